@@ -67,6 +67,49 @@ def test_deflection_blocks_equal_link_mass(stated_model, stated_params):
         np.testing.assert_allclose(M[4:6, 4:6], m2 * np.eye(2), atol=1e-12)
 
 
+@pytest.fixture(scope="module")
+def gravity_model(paper_mu_params):
+    return jflex.arm_model(paper_mu_params.replace(gravity=9.81))
+
+
+@pytest.mark.parametrize("arm", ["stated_model", "paper_mu_model", "gravity_model"])
+def test_closed_form_matches_autodiff_kinematics(arm, request, rng):
+    # Identity: the closed-form M (modal integrals), h (term-by-term Lagrange) and gravity forces
+    # use the same kinematics as the reference, which differentiates the positions of every mass
+    # element (`_points`) automatically. They agree to rounding (1e-12 relative) at 64 random
+    # states with large deflections (0.2), on both arms and with gravity on.
+    from jflex import _dynamics
+
+    model = request.getfixturevalue(arm)
+    thetas = _random_states(rng, 64, deflection=0.2)
+    rates = jnp.asarray(rng.normal(size=(64, 6)))
+    u = jnp.asarray(rng.normal(size=(64, 2)))
+
+    @jax.jit
+    @jax.vmap
+    def both(th, thd, uu):
+        fast = (
+            _dynamics._mass_matrix(model, th),
+            _dynamics._nonlinear_forces(model, th, thd),
+            _dynamics._accelerations(model, th, thd, uu),
+            _dynamics._gravity_potential(model, th),
+        )
+        reference = (
+            _dynamics._mass_matrix_autodiff(model, th),
+            _dynamics._nonlinear_forces_autodiff(model, th, thd),
+            _dynamics._accelerations_autodiff(model, th, thd, uu),
+            _dynamics._gravity_potential_points(model, th),
+        )
+        return fast, reference
+
+    fast, reference = both(thetas, rates, u)
+    for name, a, b in zip(["M", "h", "theta_ddot", "V_g"], fast, reference):
+        a, b = np.asarray(a).reshape(64, -1), np.asarray(b).reshape(64, -1)
+        scale = np.maximum(np.abs(b).max(axis=1), 1e-300)
+        assert np.all(np.abs(a - b).max(axis=1) <= 1e-12 * scale), name
+    assert np.abs(np.asarray(reference[1])).max() > 1.0  # the velocity terms are exercised
+
+
 def test_mass_matrix_independent_of_q1(stated_model):
     # The paper's footnote: the dynamics does not depend on q1.
     th = jnp.array([0.0, 0.4, 0.01, -0.02, 0.03, 0.0])
