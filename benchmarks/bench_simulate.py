@@ -14,6 +14,9 @@ intervals), rtol 1e-9 / atol 1e-11.
   sample between intervals. The scipy loop is timed on the first
   ``--scipy-seconds`` of the run and extrapolated linearly to 8 s (the per-interval
   cost is steady once the manoeuvre has started); the table says so.
+- rhs: one evaluation of the right-hand side inside compiled code (single state and
+  a vmapped batch), the closed-form dynamics the simulator uses beside the
+  autodiff-of-kinematics reference, to show where the time goes.
 
 Usage: python benchmarks/bench_simulate.py [--batch 256] [--batch-t-final 8.0] [--scipy-seconds 0.5]
 Writes benchmarks/results/bench_simulate.csv and .md.
@@ -36,6 +39,7 @@ import scipy.integrate  # noqa: E402
 
 import jflex  # noqa: E402
 from jflex._control import fast_design, paper_controllers  # noqa: E402
+from jflex import _dynamics as _dyn  # noqa: E402
 from jflex._simulate import _vector_field, simulate  # noqa: E402
 
 RTOL, ATOL = 1e-9, 1e-11
@@ -74,6 +78,30 @@ def bench_batch(model, controller, batch, t_final):
     out = _block(fn(factors))
     run_time = time.perf_counter() - t0
     return out, compile_time, run_time
+
+
+def bench_rhs(model, batch, n_evals=2000):
+    """Cost of one right-hand-side evaluation inside compiled code (a fori_loop of n_evals
+    dependent calls, so dispatch is excluded), single and vmapped over `batch` states:
+    the closed-form dynamics (`_accelerations`) vs the autodiff-of-kinematics reference."""
+    rng = np.random.default_rng(0)
+    y1 = jnp.asarray(np.r_[0.1, -1.2, 0.01 * rng.normal(size=4), rng.normal(size=6), 0.0])
+    ys = y1 + 0.01 * jnp.asarray(rng.normal(size=(batch, y1.size)))
+    u = jnp.array([0.3, -0.2])
+    out = {}
+    for name, acc in (("closed form", _dyn._accelerations), ("autodiff reference", _dyn._accelerations_autodiff)):
+        def field(y, acc=acc):
+            return jnp.concatenate([y[6:12], acc(model, y[:6], y[6:12], u), (u @ y[6:8])[None]])
+
+        def loop(y, field=field):
+            return jax.lax.fori_loop(0, n_evals, lambda i, yy: yy + 1e-9 * field(yy), y)
+
+        for label, fn, arg in (("1", jax.jit(loop), y1), (str(batch), jax.jit(jax.vmap(loop)), ys)):
+            _block(fn(arg))
+            t0 = time.perf_counter()
+            _block(fn(arg))
+            out[(name, label)] = (time.perf_counter() - t0) / n_evals
+    return out
 
 
 def bench_scipy(model, controller, seconds):
@@ -115,6 +143,10 @@ def main(argv=None):
     model = jflex.arm_model(jflex.ArmParams.paper_mu())
     design = fast_design(jflex.fast_subsystem(model, 0.0), compensator=False, source="model")
     controller = paper_controllers(model, design=design)["composite_full_state"]
+
+    rhs = bench_rhs(model, args.batch)
+    for (name, label), seconds in rhs.items():
+        print(f"RHS {name}, batch {label}: {seconds * 1e6:.2f} us per evaluation ({seconds * 1e6 / int(label):.3f} us per state)")
 
     result, compile_single, run_single = bench_jflex(model, controller, t_final, args.repeats)
     steps = int(result.steps)
@@ -164,6 +196,14 @@ def main(argv=None):
         "|---|---|---|---|---|---|",
     ]
     lines += [f"| {r['case']} | {r['compile_s']} | {r['run_s']} | {r['runs_per_s']} | {r['speedup']} | {r['note']} |" for r in rows]
+    lines += [
+        "",
+        "Right-hand side alone (inside compiled code, dispatch excluded): one evaluation of eq. (1) solved for the accelerations.",
+        "",
+        "| dynamics | states per call | us per call | us per state |",
+        "|---|---|---|---|",
+    ]
+    lines += [f"| {name} | {label} | {s * 1e6:.2f} | {s * 1e6 / int(label):.3f} |" for (name, label), s in rhs.items()]
     md_path = os.path.join(args.out, "bench_simulate.md")
     with open(md_path, "w") as fh:
         fh.write("\n".join(lines) + "\n")
