@@ -86,6 +86,12 @@ def _sigma_at(A_L, B_L, C_L, omega):
     return jnp.linalg.svd(T, compute_uv=False)
 
 
+@jax.jit
+def _smallest_sigma_on_grid(A_L, B_L, C_L, omegas):
+    """sigma_min(I + L(j w)) at each of the frequencies (direct solves; compiled once per shape)."""
+    return jax.vmap(lambda w: _sigma_at(A_L, B_L, C_L, w)[-1])(omegas)
+
+
 def margins_from_sigma(sigma_min: float | Float[ArrayLike, ""]) -> dict:
     """Multivariable gain and phase margins from the minimum singular value of I + L.
 
@@ -115,8 +121,11 @@ def min_sigma_over_frequency(
         (sigma_min, frequency).
     """
     omegas = np.logspace(-3, 4, 2000) if omegas is None else np.asarray(omegas)
-    A_L, B_L, C_L = _loop_state_space(system, controller, structure)
-    f = jax.jit(jax.vmap(lambda w: _sigma_at(A_L, B_L, C_L, w)[-1]))
+    loop = _loop_state_space(system, controller, structure)
+
+    def f(w):
+        return _smallest_sigma_on_grid(*loop, w)
+
     values = np.asarray(f(jnp.asarray(omegas)))
     i = int(np.argmin(values))
     if not refine:

@@ -41,7 +41,7 @@ from ._compensator import CompensatorStructure
 from ._dynamics import ArmModel, arm_model
 from ._fast import FastSubsystem, fast_subsystem_from_primed
 from ._params import ArmParams
-from ._robustness import _loop_state_space, margins_from_sigma
+from ._robustness import _loop_state_space, margins_from_sigma, min_sigma_over_frequency
 from ._timescale import fast_subsystem, two_time_scale
 
 #: Default frequency grid (rad per unit tau) for the minimum singular value; refined locally by golden section.
@@ -49,6 +49,15 @@ DEFAULT_FREQUENCIES = np.logspace(-2, 3, 241)
 #: Golden-section steps of the local refinement of the minimising frequency (bracket shrinks 0.618^n).
 REFINE_STEPS = 40
 _GOLDEN = 0.5 * (np.sqrt(5.0) - 1.0)
+#: Guards of the modal evaluation of sigma_min (`_ModalSensitivity`). A point is recomputed by direct
+#: solves (`jflex._robustness.min_sigma_over_frequency`) if ||V||_F ||V^-1||_F of the closed loop's
+#: eigenvectors exceeds MODAL_CONDITION_MAX (rounding amplified beyond ~1e-10), if V^-1 V differs from I by
+#: more than MODAL_BIORTHOGONALITY_MAX, or if the modal and the direct value at the minimising frequency
+#: differ by more than MODAL_CHECK_RTOL (relative).
+MODAL_CONDITION_MAX = 1e6
+MODAL_BIORTHOGONALITY_MAX = 1e-10
+MODAL_CHECK_RTOL = 1e-9
+_MODAL_DIAGNOSTICS = ("modal_condition", "modal_biorthogonality", "modal_check")
 
 SWEEP_CSV_COLUMNS = (
     "q2",
@@ -180,6 +189,8 @@ class SweepResult(eqx.Module):
         gain_margin_low_db, gain_margin_high_db, phase_margin_deg: the guaranteed margins
             from sigma_min (NaN where the closed loop is unstable).
         stable: spectral abscissa < 0.
+        modal_fallback: True where the modal evaluation of sigma_min was not trusted (near-defective
+            closed loop, see `MODAL_CONDITION_MAX`) and sigma_min was recomputed by direct solves.
         design: "full_state" or "compensator" (static).
     """
 
@@ -197,6 +208,7 @@ class SweepResult(eqx.Module):
     gain_margin_high_db: Float[Array, "..."]
     phase_margin_deg: Float[Array, "..."]
     stable: Bool[Array, "..."]
+    modal_fallback: Bool[Array, "..."]
     design: str = eqx.field(static=True, default="full_state")
 
     @property
@@ -352,25 +364,19 @@ def _small_solve(M, rhs):
 
 
 def _smallest_singular_value(loop, omega) -> Float[Array, ""]:
-    """sigma_min(I + L(j omega)) for the loop matrices of `_loop_matrices`.
+    """sigma_min(I + L(j omega)) for the loop matrices of `_loop_matrices`, by a direct solve.
 
     The same quantity as the last column of `jflex._robustness.return_difference_sigma`
-    (tests check the equality); for two inputs the SVD is replaced by the
-    eigenvalues of the Hermitian 2 x 2 matrix T^H T = [[p, q], [q*, r]]:
-    sigma_max^2 = (p + r) / 2 + sqrt(((p - r) / 2)^2 + |q|^2) (a sum of squares
-    under the root: no cancellation) and sigma_min = |det T| / sigma_max, several
-    times faster under vmap.
+    (tests check the equality); for two inputs the SVD of T = I + L is replaced by
+    sigma_min = |det T| / sigma_max(T) (`_sigma_max_2x2`). The sweep uses it once per
+    point, to check the modal evaluation at the minimising frequency.
     """
     A_L, B_L, C_L = loop
     n, m = A_L.shape[0], B_L.shape[1]
     T = jnp.eye(m) + C_L @ _small_solve(1j * omega * jnp.eye(n) - A_L, B_L.astype(jnp.complex128))
     if m != 2:
         return jnp.linalg.svd(T, compute_uv=False)[-1]
-    p = jnp.abs(T[0, 0]) ** 2 + jnp.abs(T[1, 0]) ** 2
-    r = jnp.abs(T[0, 1]) ** 2 + jnp.abs(T[1, 1]) ** 2
-    q = jnp.conj(T[0, 0]) * T[0, 1] + jnp.conj(T[1, 0]) * T[1, 1]
-    sigma_max = jnp.sqrt(0.5 * (p + r) + jnp.sqrt(0.25 * (p - r) ** 2 + jnp.abs(q) ** 2))
-    return jnp.abs(T[0, 0] * T[1, 1] - T[0, 1] * T[1, 0]) / sigma_max
+    return jnp.abs(T[0, 0] * T[1, 1] - T[0, 1] * T[1, 0]) / _sigma_max_2x2(T)
 
 
 def _margins(sigma):
@@ -379,32 +385,96 @@ def _margins(sigma):
     return low, high, m["phase_margin_deg"]
 
 
-def _sigma_min_over_frequency(plant: FastSubsystem, controller: Controller, log_omegas):
+def _sigma_max_2x2(S):
+    """Largest singular value of (..., 2, 2) matrices: the root of the larger eigenvalue of S^H S.
+
+    S^H S = [[p, q], [q*, r]], sigma_max^2 = (p + r) / 2 + sqrt(((p - r) / 2)^2 + |q|^2):
+    sums of squares only, no cancellation.
+    """
+    p = jnp.abs(S[..., 0, 0]) ** 2 + jnp.abs(S[..., 1, 0]) ** 2
+    r = jnp.abs(S[..., 0, 1]) ** 2 + jnp.abs(S[..., 1, 1]) ** 2
+    q = jnp.conj(S[..., 0, 0]) * S[..., 0, 1] + jnp.conj(S[..., 1, 0]) * S[..., 1, 1]
+    return jnp.sqrt(0.5 * (p + r) + jnp.sqrt(0.25 * (p - r) ** 2 + jnp.abs(q) ** 2))
+
+
+class _ModalSensitivity(eqx.Module):
+    """The sensitivity S(s) = (I + L(s))^-1 in the closed loop's modal coordinates.
+
+    With A_cl = A_L - B_L C_L = V diag(lambda) V^-1, the push-through identity gives
+    S(s) = I - C_L (sI - A_cl)^-1 B_L = I - sum_k P_k / (s - lambda_k), P_k = (C_L v_k)(u_k B_L)
+    with u_k the k-th row of V^-1; so sigma_min(I + L(jw)) = 1 / sigma_max(S(jw)) costs
+    O(n m^2) per frequency instead of an O(n^3) solve. V^-1 comes from the left
+    eigenvectors w_k (rows w_k^H / (w_k^H v_k)), so one eigendecomposition (the one
+    the eigenvalues and plant modes need anyway) serves everything.
+
+    Attributes:
+        eigenvalues: (n,) closed-loop eigenvalues lambda_k.
+        residues: (n, m, m) the rank-one residues P_k.
+        condition: ||V||_F ||V^-1||_F, how far the modal evaluation may amplify rounding.
+        biorthogonality: max |V^-1 V - I|, the check that the left and right vectors invert each other.
+    """
+
+    eigenvalues: Complex[Array, " n"]
+    residues: Complex[Array, "n m m"]
+    condition: Float[Array, ""]
+    biorthogonality: Float[Array, ""]
+
+    @classmethod
+    def build(cls, eigenvalues, left, right, B_L, C_L) -> "_ModalSensitivity":
+        scale = jnp.sum(jnp.conj(left) * right, axis=0)  # w_k^H v_k
+        V_inv = jnp.conj(left).T / scale[:, None]
+        n = right.shape[0]
+        residues = (C_L @ right).T[:, :, None] * (V_inv @ B_L)[:, None, :]
+        condition = jnp.linalg.norm(right) * jnp.linalg.norm(V_inv)
+        biorthogonality = jnp.max(jnp.abs(V_inv @ right - jnp.eye(n)))
+        return cls(eigenvalues, residues, condition, biorthogonality)
+
+    def sigma_min(self, log_omega):
+        """sigma_min(I + L(j omega)) at omega = exp(log_omega) (any shape)."""
+        resolvent = 1.0 / (1j * jnp.exp(log_omega)[..., None] - self.eigenvalues)
+        m = self.residues.shape[1]
+        S = jnp.eye(m) - jnp.tensordot(resolvent, self.residues, axes=1)
+        sigma_max = _sigma_max_2x2(S) if m == 2 else jnp.linalg.svd(S, compute_uv=False)[..., 0]
+        sigma = 1.0 / sigma_max
+        return jnp.where(jnp.isfinite(sigma), sigma, jnp.inf)
+
+
+def _sigma_min_over_frequency(modal: _ModalSensitivity, loop, log_omegas):
     """min over omega of sigma_min(I + L(j omega)): a log grid, then golden section around the grid minimum.
 
-    (`jflex._robustness.min_sigma_over_frequency` does the same eagerly with numpy; this one vmaps.)
+    Grid and refinement use the modal evaluation; the value at the minimising
+    frequency is then recomputed by a direct solve (`_smallest_singular_value`), and
+    the relative difference between the two is returned as the modal check.
+    (`jflex._robustness.min_sigma_over_frequency` does the same eagerly with direct solves.)
+
+    Returns:
+        (sigma_min, frequency, modal_check).
     """
-    loop = _loop_matrices(plant, controller)
-    sig = jax.vmap(lambda lw: _smallest_singular_value(loop, jnp.exp(lw)))(log_omegas)
-    sig = jnp.where(jnp.isfinite(sig), sig, jnp.inf)
+    sig = modal.sigma_min(log_omegas)
     i = jnp.argmin(sig)
     n = log_omegas.shape[0]
     lo = log_omegas[jnp.maximum(i - 1, 0)]
     hi = log_omegas[jnp.minimum(i + 1, n - 1)]
-    log_w, s = _golden_refine(lambda lw: _smallest_singular_value(loop, jnp.exp(lw)), lo, hi)
+    log_w, s = _golden_refine(modal.sigma_min, lo, hi)
     better = s < sig[i]
-    return jnp.where(better, s, sig[i]), jnp.exp(jnp.where(better, log_w, log_omegas[i]))
+    log_w, s = jnp.where(better, log_w, log_omegas[i]), jnp.where(better, s, sig[i])
+    omega = jnp.exp(log_w)
+    direct = _smallest_singular_value(loop, omega)
+    check = jnp.abs(s - direct) / jnp.maximum(direct, jnp.finfo(jnp.float64).tiny)
+    return direct, omega, check
 
 
 def _loop_point(plant: FastSubsystem, controller: Controller, log_omegas) -> dict:
     """All the sweep's numbers for one plant and a fixed controller (one batch element)."""
-    A_cl = controller.closed_loop(plant)
-    eigenvalues, eigenvectors = jnp.linalg.eig(A_cl)
+    loop = _loop_matrices(plant, controller)
+    A_cl = controller.closed_loop(plant)  # = A_L - B_L C_L
+    eigenvalues, left, right = jax.lax.linalg.eig(A_cl, compute_left_eigenvectors=True)
     n_plant = plant.A.shape[0]
-    damping, natural_frequencies = plant_modes(eigenvalues, eigenvectors, n_plant)
+    damping, natural_frequencies = plant_modes(eigenvalues, right, n_plant)
     abscissa = jnp.max(jnp.real(eigenvalues))
     stable = abscissa < 0
-    sigma, sigma_frequency = _sigma_min_over_frequency(plant, controller, log_omegas)
+    modal = _ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
+    sigma, sigma_frequency, check = _sigma_min_over_frequency(modal, loop, log_omegas)
     gm_low, gm_high, pm = _margins(sigma)
     nan = jnp.nan
     return {
@@ -419,6 +489,9 @@ def _loop_point(plant: FastSubsystem, controller: Controller, log_omegas) -> dic
         "gain_margin_high_db": jnp.where(stable, gm_high, nan),
         "phase_margin_deg": jnp.where(stable, pm, nan),
         "stable": stable,
+        "modal_condition": modal.condition,
+        "modal_biorthogonality": modal.biorthogonality,
+        "modal_check": check,
     }
 
 
@@ -511,6 +584,7 @@ def sweep(
     log_w = _log_frequencies(frequencies)
     out = _run(_q2_kernel, q2, (model, controller, log_w), out_dir, chunk_size, f"sweep_{controller.kind}", devices,
                progress)
+    out = _direct_fallback(out, lambda i: fast_subsystem(model, float(q2[i])), controller, log_w)
     payload = np.full(q2.shape, float(model.params.payload_mass))
     return _result(out, controller.kind, q2=q2, payload_mass=payload, stiffness_scale=np.ones(q2.shape))
 
@@ -562,13 +636,54 @@ def sweep_parameters(
     batched = {"q2": Q2.ravel(), "payload_mass": PM.ravel(), "stiffness_scale": SC.ravel()}
     out = _run(_parameter_kernel, batched, (params, mu_design, controller, log_w), out_dir, chunk_size,
                f"sweep_parameters_{controller.kind}", devices, progress)
+    out = _direct_fallback(
+        out,
+        lambda i: _scaled_plant(params, mu_design, *(jnp.asarray(batched[k][i]) for k in batched)),
+        controller,
+        log_w,
+    )
     out = {k: np.asarray(v).reshape(Q2.shape + np.shape(v)[1:]) for k, v in out.items()}
     return _result(out, controller.kind, q2=Q2, payload_mass=PM, stiffness_scale=SC)
+
+
+def _direct_fallback(out: dict, plant_at, controller: Controller, log_omegas) -> dict:
+    """Recompute sigma_min by direct solves where the modal evaluation is not trusted (eager, numpy).
+
+    Arguments:
+        out: the kernel's flat outputs (batch axis first), with the modal diagnostics.
+        plant_at: index -> the `FastSubsystem` of that batch element.
+        controller: the fixed design.
+        log_omegas: the frequency grid (log rad per unit tau).
+
+    Returns:
+        The outputs without the diagnostics, sigma_min, its frequency and the margins
+        replaced where needed, and ``modal_fallback`` marking those elements.
+    """
+    out = {k: np.array(v) for k, v in out.items()}
+    diagnostics = [out.pop(k) for k in _MODAL_DIAGNOSTICS]
+    limits = (MODAL_CONDITION_MAX, MODAL_BIORTHOGONALITY_MAX, MODAL_CHECK_RTOL)
+    trusted = np.logical_and.reduce([d <= limit for d, limit in zip(diagnostics, limits)])  # NaN: not trusted
+    out["modal_fallback"] = ~trusted
+    if isinstance(controller, FullStateController):
+        gains, structure = controller.K, None
+    else:
+        gains, structure = controller.structure.split(controller.G), controller.structure
+    omegas = np.exp(np.asarray(log_omegas))
+    for i in np.flatnonzero(~trusted):
+        sigma, omega = min_sigma_over_frequency(plant_at(i), gains, structure=structure, omegas=omegas)
+        margins = margins_from_sigma(sigma)
+        stable = bool(out["stable"][i])
+        out["sigma_min"][i], out["sigma_min_frequency"][i] = sigma, omega
+        out["gain_margin_low_db"][i] = float(margins["gain_margin_db"][0]) if stable else np.nan
+        out["gain_margin_high_db"][i] = float(margins["gain_margin_db"][1]) if stable else np.nan
+        out["phase_margin_deg"][i] = float(margins["phase_margin_deg"]) if stable else np.nan
+    return out
 
 
 def _result(out: dict, kind: str, **coords) -> SweepResult:
     fields = {k: np.asarray(v) for k, v in out.items()}
     fields["stable"] = fields["stable"].astype(bool)
+    fields["modal_fallback"] = fields["modal_fallback"].astype(bool)
     return SweepResult(**coords, **fields, design=kind)
 
 

@@ -7,6 +7,7 @@ import sys
 import textwrap
 
 import control
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -15,10 +16,13 @@ import jflex
 from jflex._compensator import CompensatorStructure, ltr_problem
 from jflex._robustness import closed_loop_plant_modes, min_sigma_over_frequency, return_difference_sigma
 from jflex._sweep import (
+    DEFAULT_FREQUENCIES,
+    MODAL_CONDITION_MAX,
     SWEEP_CSV_COLUMNS,
     CompensatorController,
     FullStateController,
     _loop_matrices,
+    _ModalSensitivity,
     _scaled_plant,
     _smallest_singular_value,
     read_sweep_csv,
@@ -101,39 +105,80 @@ def test_closed_form_singular_value_equals_robustness_svd(plant0, lqr0, compensa
         (compensator0, compensator0.structure.split(compensator0.G), {"structure": compensator0.structure}),
     ):
         loop = _loop_matrices(plant0, ctrl)
-        mine = np.array([float(_smallest_singular_value(loop, jnp.asarray(wi))) for wi in w])
+        mine = np.asarray(jax.jit(jax.vmap(_smallest_singular_value, in_axes=(None, 0)))(loop, jnp.asarray(w)))
         ref = np.asarray(return_difference_sigma(plant0, arg, w, **kw))[:, -1]
         np.testing.assert_allclose(mine, ref, rtol=1e-10)
 
 
-@pytest.mark.xfail(
-    reason="known open problem: on this grid fewer than 6 of the sampled q2 have the plant-mode pattern "
-    "the comparison handles (3 compared in CI); the compared points agree. Tracked in the issue note.",
-    strict=False,
-)
-def test_vmapped_sweep_equals_python_loop(full_state_sweep, paper_mu_model, lqr0):
-    # A loop over q2 with numpy eigenvalues and the eager sigma routine: the same numbers.
-    compared = 0
-    for i in range(len(Q2_GRID)):
-        plant = jflex.fast_subsystem(paper_mu_model, float(Q2_GRID[i]))
+def _modal(ctrl, plant):
+    loop = _loop_matrices(plant, ctrl)
+    eigenvalues, left, right = jax.lax.linalg.eig(ctrl.closed_loop(plant), compute_left_eigenvectors=True)
+    return _ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
+
+
+def test_modal_sensitivity_equals_direct_svd(plant0, lqr0, compensator0):
+    # 1 / sigma_max of (I + L)^-1 = I - C_L (sI - A_cl)^-1 B_L in the closed loop's modal coordinates (what the
+    # sweep evaluates on its grid) against the SVD of I + L by direct solves (jflex._robustness).
+    w = np.logspace(-2, 3, 7)
+    for ctrl, arg, kw in (
+        (FullStateController(lqr0.K), lqr0.K, {}),
+        (compensator0, compensator0.structure.split(compensator0.G), {"structure": compensator0.structure}),
+    ):
+        A_L, B_L, C_L = (np.asarray(m) for m in _loop_matrices(plant0, ctrl))
+        # The identity the modal form relies on: the controller's closed loop is A_L - B_L C_L.
+        np.testing.assert_allclose(np.asarray(ctrl.closed_loop(plant0)), A_L - B_L @ C_L, rtol=0, atol=1e-12)
+        modal = _modal(ctrl, plant0)
+        ref = np.asarray(return_difference_sigma(plant0, arg, w, **kw))[:, -1]
+        np.testing.assert_allclose(np.asarray(modal.sigma_min(jnp.log(w))), ref, rtol=1e-10)
+        assert float(modal.condition) < 1e4 and float(modal.biorthogonality) < 1e-12  # a well-conditioned basis
+
+
+def test_modal_guard_flags_a_near_defective_loop():
+    # A closed loop with a near-double pole (eigenvalues -1 and -1 - 1e-10 with one chain): its eigenvectors are
+    # almost parallel, ||V|| ||V^-1|| ~ 1e10, so the modal evaluation must not be trusted there.
+    A_cl = jnp.array([[-1.0, 1.0], [0.0, -1.0 - 1e-10]])
+    eigenvalues, left, right = jax.lax.linalg.eig(A_cl, compute_left_eigenvectors=True)
+    modal = _ModalSensitivity.build(eigenvalues, left, right, jnp.eye(2), jnp.zeros((2, 2)))
+    assert float(modal.condition) > MODAL_CONDITION_MAX
+
+
+def test_direct_fallback_equals_modal_sweep(monkeypatch, paper_mu_model, lqr0, full_state_sweep):
+    # With the guard forced (every point distrusted), sigma_min comes from direct solves
+    # (jflex._robustness.min_sigma_over_frequency on the same grid): the same numbers as the modal sweep.
+    assert not full_state_sweep.modal_fallback.any()  # the normal sweep needed no fallback on this grid
+    monkeypatch.setattr(jflex._sweep, "MODAL_CONDITION_MAX", 0.0)
+    res = sweep(paper_mu_model, Q2_GRID, lqr0)
+    assert res.modal_fallback.all()
+    np.testing.assert_allclose(res.sigma_min, full_state_sweep.sigma_min, rtol=1e-9)
+    np.testing.assert_allclose(res.sigma_min_frequency, full_state_sweep.sigma_min_frequency, rtol=1e-5)
+    np.testing.assert_allclose(res.phase_margin_deg, full_state_sweep.phase_margin_deg, rtol=1e-9)  # NaN alike
+
+
+def test_vmapped_sweep_equals_python_loop(full_state_sweep, compensator_sweep, paper_mu_model, lqr0, compensator0):
+    # A loop over q2 with numpy eigenvalues and the eager direct-solve sigma routine: the same numbers at every
+    # grid point. For the full-state design all closed-loop poles are plant modes: a conjugate pair is one mode
+    # with damping -Re/|lambda|; a pair split into two real poles (at some q2 here) is one overdamped mode,
+    # reported as damping +1 (or -1 for a positive pole).
+    N, P_w = compensator0.structure.split(compensator0.G)
+    for i, q2 in enumerate(Q2_GRID):
+        plant = jflex.fast_subsystem(paper_mu_model, float(q2))
         A_cl = np.asarray(plant.A) - np.asarray(plant.B) @ np.asarray(lqr0.K)
         ev = np.linalg.eigvals(A_cl)
         np.testing.assert_allclose(full_state_sweep.spectral_abscissa[i], ev.real.max(), rtol=1e-9, atol=1e-12)
         assert bool(full_state_sweep.stable[i]) == (ev.real.max() < 0)
+        zeta = np.asarray(full_state_sweep.damping[i])
+        r = zeta.size
         up = ev[ev.imag > 0]
-        if up.size == 4:  # four oscillatory modes (at some unstable q2 a pair splits into two real poles)
-            up = up[np.argsort(np.abs(up))]
-            np.testing.assert_allclose(full_state_sweep.damping[i], -up.real / np.abs(up), rtol=1e-8, atol=1e-12)
-            compared += 1
-        elif up.size == 3:  # one overdamped mode (two real poles): reported as damping 1, the others as above
-            zeta = np.sort(np.asarray(full_state_sweep.damping[i]))
-            assert np.sum(zeta == 1.0) == 1
-            np.testing.assert_allclose(np.sort(zeta[zeta != 1.0]), np.sort(-up.real / np.abs(up)), rtol=1e-8)
-            compared += 1
-        if i in (0, 3, 7):
-            s, _ = min_sigma_over_frequency(plant, lqr0.K)
-            np.testing.assert_allclose(full_state_sweep.sigma_min[i], s, rtol=1e-5)
-    assert compared >= 6  # (3 points with four pairs, the others with one overdamped mode, on this grid)
+        overdamped = np.abs(zeta) == 1.0
+        assert overdamped.sum() == r - up.size
+        assert set(zeta[overdamped]) <= set(-np.sign(ev[ev.imag == 0].real))
+        np.testing.assert_allclose(np.sort(zeta[~overdamped]), np.sort(-up.real / np.abs(up)), rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose(np.sort(np.asarray(full_state_sweep.natural_frequencies[i])[~overdamped]),
+                                   np.sort(np.abs(up)), rtol=1e-10)
+        s, _ = min_sigma_over_frequency(plant, lqr0.K, omegas=DEFAULT_FREQUENCIES)
+        np.testing.assert_allclose(full_state_sweep.sigma_min[i], s, rtol=1e-9)
+        s, _ = min_sigma_over_frequency(plant, (N, P_w), structure=compensator0.structure, omegas=DEFAULT_FREQUENCIES)
+        np.testing.assert_allclose(compensator_sweep.sigma_min[i], s, rtol=1e-9)
 
 
 def test_lqr_sigma_min_at_least_one_python_control(full_state_sweep, plant0):
