@@ -8,9 +8,9 @@ python-control for the loop's frequency response (``StateSpace.__call__``),
 numpy for eigenvalues and SVDs and scipy.optimize.minimize_scalar for the
 refinement; the plant matrices at each q2 are given to it precomputed (its time
 excludes the model), jflex's time includes the model. Compile time is reported
-apart; run time is the best of a few repeats.
+apart; run times (jflex and reference) are the best of a few repeats.
 
-    python benchmarks/bench_sweep.py [--n-q2 361] [--repeats 3] [--no-compensator]
+    python benchmarks/bench_sweep.py [--n-q2 361] [--repeats 3] [--reference-repeats 2] [--no-compensator]
 
 Writes benchmarks/results/bench_sweep.{csv,md}.
 """
@@ -84,6 +84,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-q2", type=int, default=361)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--reference-repeats", type=int, default=2)
     ap.add_argument("--no-compensator", action="store_true")
     args = ap.parse_args(argv)
 
@@ -108,9 +109,8 @@ def main(argv=None):
         first = sweep(model, grid, controller)
         first_s = time.perf_counter() - t
         run_s, res = time_best(lambda: sweep(model, grid, controller), args.repeats)
-        t = time.perf_counter()
-        ref = [reference_point(*p, controller, DEFAULT_FREQUENCIES) for p in plants]
-        ref_s = time.perf_counter() - t
+        ref_s, ref = time_best(lambda: [reference_point(*p, controller, DEFAULT_FREQUENCIES) for p in plants],
+                               args.reference_repeats)
         d_sigma = max(abs(r["sigma_min"] - s) / s for r, s in zip(ref, res.sigma_min))
         d_damp = max(np.max(np.abs(r["damping"] - d)) for r, d in zip(ref, res.damping))
         d_absc = max(abs(r["spectral_abscissa"] - a) for r, a in zip(ref, res.spectral_abscissa))
@@ -119,14 +119,18 @@ def main(argv=None):
             jflex_run_s=run_s, jflex_configs_per_s=grid.size / run_s, reference_s=ref_s,
             reference_configs_per_s=grid.size / ref_s, speedup=ref_s / run_s, max_rel_diff_sigma_min=d_sigma,
             max_abs_diff_damping=d_damp, max_abs_diff_abscissa=d_absc,
+            modal_fallbacks=int(np.sum(res.modal_fallback)),
         ))
         print(f"{name}: done", flush=True)
     write_tables("bench_sweep", rows, notes=[
         f"q2 grid: {args.n_q2} values on [-pi, pi]; frequency grid {DEFAULT_FREQUENCIES.size} log-spaced points "
         f"{DEFAULT_FREQUENCIES[0]:g}..{DEFAULT_FREQUENCIES[-1]:g} rad/tau, then local refinement.",
-        "jflex: one vmapped call (model included), best of repeats; compile = first call - best run.",
+        "jflex: one vmapped call (model included), best of repeats; compile = first call - best run. sigma_min on "
+        "the grid and in the refinement from the closed loop's modal form (1 / sigma_max of (I + L)^-1, one "
+        "eigendecomposition per q2), checked by a direct solve at the minimiser; modal_fallbacks = points "
+        "recomputed by direct solves because the eigenvector basis was ill-conditioned.",
         "reference: python loop, python-control StateSpace frequency response + numpy SVD + scipy "
-        "minimize_scalar(bounded); plant matrices precomputed (model excluded).",
+        f"minimize_scalar(bounded); plant matrices precomputed (model excluded); best of {args.reference_repeats}.",
         "compensator: a (1,3) compensator from stabilising_start (timing does not depend on which G).",
     ])
 
