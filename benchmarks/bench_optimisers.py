@@ -1,16 +1,19 @@
 """Compensator optimisers on the paper problem from the same 16 stabilising starts (issue 5, Speed).
 
-jflex methods (barrier-newton, the default, vmapped over the starts and run one
-by one; optax L-BFGS; Moerder-Calise) against a plain scipy reference: L-BFGS-B
-with scipy.linalg.solve_continuous_lyapunov and the analytic gradients of eq.
-(22c) and of the barrier, on the same barrier function and mu schedule.
-Compile time is reported apart from run time (jflex: first call minus second
-call on the same starts). Success = a feasible point with relative KKT
-residual <= 1e-6 (`kkt_residual`, the same measure for every method).
+jflex methods (barrier-newton, the default; optax L-BFGS; optax Adam;
+Moerder-Calise), each run start by start through `design_compensator`, against a
+plain scipy reference: L-BFGS-B with scipy.linalg.solve_continuous_lyapunov and
+the analytic gradients of eq. (22c) and of the barrier, on the same barrier
+function and mu schedule. Compile time is reported apart from run time (jflex:
+first call on start 0 minus the second call on it). Success = a feasible point
+with relative KKT residual <= 1e-6 (`kkt_residual`, the same measure for every
+method); every final point also gets the Moerder-Calise fixed-point test.
 
     python benchmarks/bench_optimisers.py [--starts 16] [--obs 2,2] [--quick]
 
-Writes benchmarks/results/bench_optimisers.{csv,md}.
+Writes benchmarks/results/bench_optimisers.{csv,md}, bench_optimisers_per_start.csv (the cost
+reached from every start: the multistart table) and bench_optimisers_costs.png; caches the
+starts in optimiser_starts_<obs>.npz.
 """
 
 from __future__ import annotations
@@ -20,7 +23,6 @@ import csv
 import os
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
@@ -30,30 +32,45 @@ import jflex
 from jflex._compensator import closed_loop, ltr_cost, ltr_problem
 from jflex._lqr_design import full_state_design
 from jflex._optimise import (
-    _BARRIER_DEFAULTS,
-    _barrier_newton_many,
-    _Objective,
     design_compensator,
     kkt_residual,
-    moerder_calise,
+    moerder_calise_fixed_point_test,
     stabilising_start,
 )
 
 MARGIN = 0.01
 
 
-def make_starts(problem, n, seed=0):
-    """n stabilising starts: stabilising_start from random gains of growing size (the first from G = 0)."""
+def make_starts(problem, n, seed=0, spread=0.5, cache=None):
+    """n stabilising starts: the default start (stabilising_start from G = 0) and n - 1 log-normal
+    perturbations of it, G0 * exp(spread * N(0, 1)) entrywise, each re-stabilised by stabilising_start.
+
+    The starts are cached in ``cache`` (an .npz path) when given, so that the benchmark and the
+    multistart experiment use the same starts and a rerun does not rebuild them.
+    """
+    if cache and os.path.exists(cache):
+        data = np.load(cache)
+        if data["starts"].shape[0] >= n and int(data["seed"]) == seed:
+            return data["starts"][:n]
     rng = np.random.default_rng(seed)
-    starts = []
-    while len(starts) < n:
-        G0 = None if not starts else rng.normal(size=problem.n_gains) * 10.0 ** rng.uniform(0, 2)
+    t = time.perf_counter()
+    base, ok = stabilising_start(problem)
+    print(f"start 0 (default): stabilised={ok} in {time.perf_counter() - t:.1f} s", flush=True)
+    starts = [np.asarray(base)]
+    tries = 0
+    while len(starts) < n and tries < 4 * n:
+        tries += 1
+        G0 = np.asarray(base) * np.exp(spread * rng.normal(size=base.shape))
         t = time.perf_counter()
-        G, ok = stabilising_start(problem, G0)
+        G, ok = stabilising_start(problem, G0, max_stages=30)
         print(f"start {len(starts)}: stabilised={ok} in {time.perf_counter() - t:.1f} s", flush=True)
         if ok:
             starts.append(np.asarray(G))
-    return np.stack(starts)
+    starts = np.stack(starts)
+    if cache:
+        os.makedirs(os.path.dirname(cache), exist_ok=True)
+        np.savez(cache, starts=starts, seed=seed)
+    return starts
 
 
 def scipy_reference(problem, G0, mu0=1e-2, mu_factor=0.2, mu_final=1e-10, maxiter=200):
@@ -81,7 +98,7 @@ def scipy_reference(problem, G0, mu0=1e-2, mu_factor=0.2, mu_final=1e-10, maxite
         gB = -2 * Bt.T @ Y @ X @ Ct.T / tr
         return J + mu * np.log(tr), ((gJ + mu * gB) * scale).ravel()
 
-    x = np.ones(G0.size)
+    x = (G0 / scale).ravel()  # x * scale is exactly G0
     mu = mu0 * phi(x, 0.0)[0]
     iterations = 0
     while True:
@@ -94,13 +111,34 @@ def scipy_reference(problem, G0, mu0=1e-2, mu_factor=0.2, mu_final=1e-10, maxite
 
 
 def assess(problem, G):
+    """(J, relative KKT residual, success, Moerder-Calise fixed-point change) at G, the same measure for every method."""
     G = jnp.asarray(G)
     alpha = float(np.max(np.linalg.eigvals(np.asarray(closed_loop(problem, G))).real))
-    if not alpha <= -MARGIN * (1 - 1e-9):
-        return np.inf, np.inf, False
+    if not (np.all(np.isfinite(np.asarray(G))) and alpha <= -MARGIN * (1 - 1e-9)):
+        return np.inf, np.inf, False, np.inf
     J = float(ltr_cost(problem, G, check=False))
     kkt = kkt_residual(problem, G, margin=MARGIN)["kkt"]
-    return J, kkt, kkt <= 1e-6
+    return J, kkt, kkt <= 1e-6, moerder_calise_fixed_point_test(problem, G, margin=MARGIN)
+
+
+def plot_costs(path, per_start, methods):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for i, m in enumerate(methods):
+        J = np.array([r["cost"] for r in per_start if r["method"] == m])
+        J = J[np.isfinite(J)]
+        ax.scatter(J, np.full(J.size, i) + np.linspace(-0.15, 0.15, J.size), s=18)
+    ax.set_yticks(range(len(methods)), methods)
+    ax.set_xlabel("final cost J (eq. 21), lower is better")
+    ax.set_title("Compensator optimisers from the same stabilising starts (one dot per start)")
+    ax.grid(True, axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main():
@@ -110,76 +148,81 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small iteration budgets (smoke run)")
     args = ap.parse_args()
     obs = tuple(int(c) for c in args.obs.split(","))
+    out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+    os.makedirs(out, exist_ok=True)
     s = jflex.paper_fast_subsystem()
     problem = ltr_problem(s.A, s.B, s.C, full_state_design(s).K, obs, 1e-6)
-    starts = make_starts(problem, args.starts)
-    budget = dict(max_iterations=200, max_inner=20) if args.quick else dict(max_iterations=1500, max_inner=60)
-    rows = []
+    starts = make_starts(problem, args.starts, cache=os.path.join(out, f"optimiser_starts_{obs[0]}{obs[1]}.npz"))
+    q = args.quick
+    methods = {
+        "barrier-newton": dict(max_iterations=200, max_inner=20) if q else dict(max_iterations=1500, max_inner=60),
+        "lbfgs": dict(steps_per_stage=20 if q else 100),
+        "adam": dict(steps_per_stage=50 if q else 500),
+        "moerder-calise": dict(max_iterations=50 if q else 500),
+    }
+    per_start = []
 
-    def record(method, times, compile_s, Gs, iterations):
-        res = [assess(problem, G) for G in Gs]
-        costs = np.array([r[0] for r in res])
-        rows.append(dict(
-            method=method, starts=len(Gs), compile_s=compile_s, run_s_total=float(np.sum(times)),
-            run_s_per_start=float(np.mean(times)), iterations_mean=float(np.mean(iterations)),
-            cost_best=float(np.min(costs)), cost_median=float(np.median(costs)),
-            kkt_best=float(min(r[1] for r in res)), success_rate=float(np.mean([r[2] for r in res])),
-        ))
-        print(rows[-1], flush=True)
-
-    # jflex default, vmapped over all starts at once.
-    obj = _Objective(problem, jnp.asarray(starts[0]))
-    opts = tuple(sorted({**_BARRIER_DEFAULTS, **budget}.items()))
-    t = time.perf_counter()
-    st = _barrier_newton_many(obj, jnp.asarray(starts), "margin", MARGIN, None, opts)
-    jax.block_until_ready(st.G)
-    first = time.perf_counter() - t
-    t = time.perf_counter()
-    st = _barrier_newton_many(obj, jnp.asarray(starts), "margin", MARGIN, None, opts)
-    jax.block_until_ready(st.G)
-    run = time.perf_counter() - t
-    record("jflex barrier-newton (vmap)", [run / len(starts)] * len(starts), first - run, np.asarray(st.G),
-           np.asarray(st.iterations))
-
-    # jflex methods one start at a time (first call compiles: timed apart).
-    for method, kw in [("barrier-newton", budget), ("lbfgs", dict(steps_per_stage=100 if not args.quick else 20)),
-                       ("moerder-calise", dict(max_iterations=500 if not args.quick else 50))]:
+    def run_jflex(method, kw):
+        # First call on start 0 compiles; the second call on the same start is the run time.
         t = time.perf_counter()
         design_compensator(problem, method, starts[0], **kw)
         first = time.perf_counter() - t
-        times, Gs, its = [], [], []
-        for G0 in starts:
+        for i, G0 in enumerate(starts):
             d = design_compensator(problem, method, G0, **kw)
-            times.append(d.wall_time_s)
-            Gs.append(np.asarray(d.G))
-            its.append(d.iterations)
-        record(f"jflex {method}", times, max(first - times[0], 0.0), Gs, its)
+            if i == 0:
+                compile_s = max(first - d.wall_time_s, 0.0)
+            J, kkt, ok, mc = assess(problem, d.G)
+            per_start.append(dict(method=f"jflex {method}", start=i, cost=J, kkt=kkt, success=ok, mc_fixed_point=mc,
+                                  run_s=d.wall_time_s, iterations=d.iterations, compile_s=compile_s))
+            print(per_start[-1], flush=True)
 
-    times, Gs, its = [], [], []
-    for G0 in starts:
+    for method, kw in methods.items():
+        run_jflex(method, kw)
+    for i, G0 in enumerate(starts):
         t = time.perf_counter()
-        G, it = scipy_reference(problem, G0, maxiter=50 if args.quick else 200)
-        times.append(time.perf_counter() - t)
-        Gs.append(G)
-        its.append(it)
-    record("scipy L-BFGS-B (reference)", times, 0.0, Gs, its)
+        G, it = scipy_reference(problem, G0, maxiter=50 if q else 200)
+        run_s = time.perf_counter() - t
+        J, kkt, ok, mc = assess(problem, G)
+        per_start.append(dict(method="scipy L-BFGS-B (reference)", start=i, cost=J, kkt=kkt, success=ok,
+                              mc_fixed_point=mc, run_s=run_s, iterations=it, compile_s=0.0))
+        print(per_start[-1], flush=True)
 
-    out = os.path.join(os.path.dirname(__file__), "results")
-    os.makedirs(out, exist_ok=True)
-    keys = list(rows[0])
+    with open(os.path.join(out, "bench_optimisers_per_start.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, list(per_start[0]))
+        w.writeheader()
+        w.writerows(per_start)
+    names = list(dict.fromkeys(r["method"] for r in per_start))
+    ref = {r["start"]: r for r in per_start if r["method"] == names[-1]}
+    rows = []
+    for m in names:
+        rs = [r for r in per_start if r["method"] == m]
+        costs = np.array([r["cost"] for r in rs])
+        rows.append(dict(
+            method=m, starts=len(rs), compile_s=rs[0]["compile_s"], run_s_median=float(np.median([r["run_s"] for r in rs])),
+            iterations_mean=float(np.mean([r["iterations"] for r in rs])), cost_best=float(np.min(costs)),
+            cost_median=float(np.median(costs)), kkt_best=float(min(r["kkt"] for r in rs)),
+            success_rate=float(np.mean([r["success"] for r in rs])),
+            at_most_scipy_cost=float(np.mean([r["cost"] <= ref[r["start"]]["cost"] * (1 + 1e-9) for r in rs])),
+            mc_fixed_point_rate=float(np.mean([r["mc_fixed_point"] < 1e-6 for r in rs])),
+        ))
     with open(os.path.join(out, "bench_optimisers.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, keys)
+        w = csv.DictWriter(f, list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    ref = rows[-1]["run_s_per_start"]
+    plot_costs(os.path.join(out, "bench_optimisers_costs.png"), per_start, names)
+    t_ref = rows[-1]["run_s_median"]
     lines = [f"Compensator optimisers, paper problem obs_indices {obs}, rho 1e-6, margin 0.01, {len(starts)} "
-             f"stabilising starts, CPU, one thread{' (quick budgets)' if args.quick else ''}.", "",
-             "| method | compile (s) | run per start (s) | speed-up vs scipy | iterations (mean) | best J | median J "
-             "| best KKT | success |", "|---|---|---|---|---|---|---|---|---|"]
+             f"stabilising starts (the default start and log-normal perturbations of it), CPU, one thread"
+             f"{' (quick budgets)' if q else ''}. Success: feasible with relative KKT residual <= 1e-6. "
+             "J <= scipy: share of starts where the method ends at most at the reference's cost from the same start. "
+             "MC fixed point: one Moerder-Calise step from the final point moves J by < 1e-6 relative.", "",
+             "| method | compile (s) | run per start, median (s) | speed-up vs scipy | iterations (mean) | best J "
+             "| median J | best KKT | success | J <= scipy | MC fixed point |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['method']} | {r['compile_s']:.1f} | {r['run_s_per_start']:.3f} | "
-                     f"{ref / r['run_s_per_start']:.1f}x | {r['iterations_mean']:.0f} | {r['cost_best']:.6g} | "
-                     f"{r['cost_median']:.6g} | {r['kkt_best']:.1e} | {r['success_rate']:.0%} |")
+        lines.append(f"| {r['method']} | {r['compile_s']:.1f} | {r['run_s_median']:.2f} | "
+                     f"{t_ref / r['run_s_median']:.2f}x | {r['iterations_mean']:.0f} | {r['cost_best']:.6g} | "
+                     f"{r['cost_median']:.6g} | {r['kkt_best']:.1e} | {r['success_rate']:.0%} | "
+                     f"{r['at_most_scipy_cost']:.0%} | {r['mc_fixed_point_rate']:.0%} |")
     text = "\n".join(lines) + "\n"
     with open(os.path.join(out, "bench_optimisers.md"), "w") as f:
         f.write(text)

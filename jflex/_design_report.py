@@ -19,7 +19,7 @@ from . import _paper
 from ._compensator import CompensatorStructure, ltr_problem
 from ._fast import paper_fast_subsystem
 from ._lqr_design import full_state_design
-from ._optimise import design_compensator, moerder_calise, stabilising_start
+from ._optimise import design_compensator, moerder_calise, moerder_calise_fixed_point_test, stabilising_start
 from ._robustness import (
     closed_loop_plant_modes,
     margins_from_sigma,
@@ -133,11 +133,15 @@ def paper_fast_design_section(system=None, quick: bool = False, *, bounded: bool
         G0, ok = stabilising_start(problem, target_abscissa=-0.05)
         G_mc, it_mc, hist = moerder_calise(problem, G0, margin=CANONICAL["margin"], max_iterations=mc_iterations)
         mc = dict(cost=float(hist[-1]), iterations=it_mc, start_cost=float(hist[0]),
-                  note="Moerder-Calise iteration from the same stabilising start")
+                  note="Moerder-Calise iteration from the same stabilising start (no rho continuation)")
         for bound in variants:
             design = design_compensator(problem, None, G0, margin=CANONICAL["margin"], max_pole_magnitude=bound,
-                                        **budget)
-            section["compensators"].append(compensator_entry(system, design, structure, mc=mc))
+                                        rho_continuation=True, **budget)
+            entry = compensator_entry(system, design, structure, mc=mc)
+            if np.isfinite(design.cost):
+                entry["moerder_calise_fixed_point_change"] = moerder_calise_fixed_point_test(
+                    problem, design.G, margin=CANONICAL["margin"])
+            section["compensators"].append(entry)
     section["wall_time_s"] = time.perf_counter() - t0
     return section
 

@@ -40,7 +40,15 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float
 
-from ._compensator import LTRProblem, _check_gain, closed_loop, cost_check, ltr_cost, moerder_calise_gain
+from ._compensator import (
+    LTRProblem,
+    _check_gain,
+    closed_loop,
+    cost_check,
+    ltr_cost,
+    ltr_problem,
+    moerder_calise_gain,
+)
 from ._linalg import solve_lyapunov
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
@@ -431,9 +439,11 @@ def _barrier_options(options):
     return {**_BARRIER_DEFAULTS, **options}
 
 
-def _barrier_newton_core(obj, G0, formulation, margin, max_pole_magnitude, opts):
-    """One interior-point run from G0."""
+def _barrier_newton_core(obj, G0, formulation, margin, max_pole_magnitude, opts, max_iterations=None):
+    """One interior-point run from G0 (``max_iterations``, if given, a traced override of the option)."""
     opts = dict(opts)
+    if max_iterations is not None:
+        opts["max_iterations"] = max_iterations
     phi = lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude)  # noqa: E731
     J0 = ltr_cost(obj.problem, G0, check=False)
     mu0 = opts.pop("mu0") * J0
@@ -451,7 +461,10 @@ def _barrier_newton_many(obj, G0s, formulation, margin, max_pole_magnitude, opts
 
 def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options):
     opts = _barrier_options(options)
-    st = _barrier_newton_solve(obj, G0, formulation, margin, max_pole_magnitude, tuple(sorted(opts.items())))
+    max_iterations = jnp.asarray(opts.pop("max_iterations"))  # traced: a new budget does not recompile
+    st = _barrier_newton_solve(obj, G0, formulation, margin, max_pole_magnitude, tuple(sorted(opts.items())),
+                               max_iterations)
+    opts["max_iterations"] = int(max_iterations)
     notes = []
     if bool(st.stalled):
         notes.append(f"stopped: trust region collapsed at barrier weight mu = {float(st.mu):.2e} "
@@ -501,7 +514,7 @@ def _run_optax(obj, G0, formulation, margin, max_pole_magnitude, options, which)
     steps = o["steps_per_stage"] or (200 if which == "lbfgs" else 500)
     scale = jnp.abs(G0) + 1e-3 * jnp.max(jnp.abs(G0))
     mu = o["mu0"] * float(ltr_cost(obj.problem, G0, check=False))
-    x = jnp.ones_like(G0) * jnp.sign(G0 + (G0 == 0))
+    x = G0 / scale  # x * scale is exactly G0
     history, iterations = [], 0
     while True:
         x, fx = _optax_stage(obj, x, scale, jnp.asarray(mu), formulation, margin, max_pole_magnitude, which,
@@ -573,6 +586,28 @@ def moerder_calise_fixed_point_test(problem: LTRProblem, G: Float[ArrayLike, "p 
     return abs(history[-1] - J0) / J0
 
 
+#: Iteration budget of each intermediate stage of the rho continuation.
+CONTINUATION_STAGE_ITERATIONS = 200
+
+
+def _continuation_rhos(problem, method, rho_continuation, *, default):
+    """The control weights of the intermediate continuation stages (the problem's own rho excluded)."""
+    if rho_continuation is None:
+        rho_continuation = default and method == "barrier-newton"
+    if rho_continuation is False:
+        return ()
+    if method != "barrier-newton":
+        raise ValueError(f"rho_continuation is implemented for method 'barrier-newton' only, not {method!r}")
+    rho = float(problem.rho)
+    if rho_continuation is True:
+        rhos = [10.0**k for k in range(0, int(np.floor(np.log10(rho))) - 1, -1)]
+    else:
+        rhos = [float(r) for r in rho_continuation]
+        if any(not np.isfinite(r) or r <= 0 for r in rhos) or any(a <= b for a, b in zip(rhos, rhos[1:])):
+            raise ValueError(f"rho_continuation must be positive and strictly decreasing, got {rho_continuation!r}")
+    return tuple(r for r in rhos if r > rho * (1 + 1e-12))
+
+
 def design_compensator(
     problem: LTRProblem,
     method: str | None = None,
@@ -582,6 +617,7 @@ def design_compensator(
     margin: float = 0.01,
     max_pole_magnitude: float | None = None,
     tol: float = KKT_TOLERANCE,
+    rho_continuation: bool | tuple[float, ...] | None = None,
     **options,
 ) -> CompensatorDesign:
     """Design the fixed-order LTR compensator (paper Section 3).
@@ -603,6 +639,16 @@ def design_compensator(
             can have no minimiser, its infimum reached as a compensator pole
             runs to -inf).
         tol: KKT tolerance (relative, 1e-6).
+        rho_continuation: solve the problem first for larger control weights
+            and warm-start each from the last (barrier-newton only): a tuple of
+            rho values (decreasing, each above the problem's rho), True for
+            1, 1e-1, ... (decades down to the problem's rho), False for none.
+            Default (None): True when G0 is None and the method is
+            barrier-newton, False otherwise. At rho >= 0.1 the problem is well
+            conditioned and solved to its KKT tolerance; following the valley
+            down to rho = 1e-6 ends at a lower J than starting at 1e-6 (paper
+            problem (2, 2): 16.1 against 23.5 in a 300-iteration test).
+            Each stage runs at most ``CONTINUATION_STAGE_ITERATIONS``.
         options: method options (mu0, mu_factor, mu_final, inner_tol,
             max_inner, max_iterations for the interior point; steps_per_stage,
             learning_rate for optax; max_iterations for Moerder-Calise).
@@ -620,6 +666,7 @@ def design_compensator(
         raise ValueError(f"formulation must be one of {FORMULATIONS}, got {formulation!r}")
     if not margin >= 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
+    rhos = _continuation_rhos(problem, method, rho_continuation, default=G0 is None)
     notes = []
     if G0 is None:
         G0, ok = stabilising_start(problem, target_abscissa=-max(5 * margin, 0.05))
@@ -638,7 +685,22 @@ def design_compensator(
     obj = _Objective(problem, jnp.asarray(G0))
     history = None
     if method == "barrier-newton":
-        G, iterations, more, history = _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options)
+        stages, iterations = [], 0
+        for rho in rhos:
+            stage_problem = ltr_problem(problem.A, problem.B, problem.C, problem.K_full, problem.structure.obs_indices,
+                                        rho)
+            stage_options = {**options, "max_iterations": min(options.get("max_iterations", 10**9),
+                                                               CONTINUATION_STAGE_ITERATIONS)}
+            G0, its, _, _ = _run_barrier_newton(_Objective(stage_problem, jnp.asarray(G0)), G0, formulation, margin,
+                                                max_pole_magnitude, stage_options)
+            iterations += its
+            stages.append(dict(rho=float(rho), cost=float(ltr_cost(stage_problem, G0, check=False)), iterations=its))
+        if rhos:
+            notes.append("rho continuation " + ", ".join(f"{s['rho']:g} (J {s['cost']:.4g})" for s in stages))
+            obj = _Objective(problem, jnp.asarray(G0))
+        G, its, more, history = _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options)
+        iterations += its
+        history = dict(history, continuation=stages)
         notes.extend(more)
     elif method in ("lbfgs", "adam"):
         G, iterations, more, history = _run_optax(obj, G0, formulation, margin, max_pole_magnitude, options, method)

@@ -208,6 +208,14 @@ def design_markdown(section: dict) -> str:
             lines.append(
                 f"- {obs}: J = {_fmt(mc['cost'])} after {mc['iterations']} iterations (start J = {_fmt(mc['start_cost'])})"
             )
+    fps = [(tuple(c["obs_indices"]), c.get("max_pole_magnitude"), c["moerder_calise_fixed_point_change"])
+           for c in section["compensators"] if "moerder_calise_fixed_point_change" in c]
+    if fps:
+        lines += ["", "Fixed-point test: relative change of J after one Moerder-Calise step started at each design "
+                  "(below 1e-6 at a stationary point):", ""]
+        for obs, bound, change in fps:
+            where = "" if bound is None else f", |pole| <= {_fmt(bound)}"
+            lines.append(f"- {obs}{where}: {change:.2e}")
     lines += [
         "",
         "![Fig. 2a](fig2a_sigma.png)",

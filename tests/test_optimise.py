@@ -114,3 +114,53 @@ def test_lbfgs_short_run_is_feasible(paper_problem, start):
     d = design_compensator(paper_problem, "lbfgs", start, steps_per_stage=10, mu_final=1e-2)
     assert d.spectral_abscissa < -MARGIN
     assert d.cost < float(ltr_cost(paper_problem, start))
+
+
+# --------------------------------------------------------------------------- a well-conditioned instance: rho = 1
+
+
+@pytest.fixture(scope="session")
+def rho1_problem(paper_problem):
+    from jflex._compensator import ltr_problem
+
+    p = paper_problem
+    return ltr_problem(p.A, p.B, p.C, p.K_full, p.structure.obs_indices, 1.0)
+
+
+@pytest.fixture(scope="session")
+def rho1_design(rho1_problem, start):
+    return design_compensator(rho1_problem, None, start)
+
+
+def test_rho1_design_reaches_kkt_and_is_a_moerder_calise_fixed_point(rho1_problem, rho1_design, start):
+    # At rho = 1 the gains stay O(1) and the problem is well conditioned: the default must reach the
+    # issue's KKT tolerance (1e-6, relative), the point must be a fixed point of the Moerder-Calise
+    # iteration (one step moves J by < 1e-6 relative), and Moerder-Calise from the same start must
+    # end at the same minimum (it stops when the margin blocks its step: within 1e-4 relative, and
+    # not below the default's J).
+    from jflex._optimise import moerder_calise_fixed_point_test
+
+    d = rho1_design
+    assert d.converged, d.message
+    assert d.grad_norm <= 1e-6
+    assert d.spectral_abscissa <= -MARGIN * (1 - 1e-9)
+    assert moerder_calise_fixed_point_test(rho1_problem, d.G, margin=MARGIN) < 1e-6
+    _, _, history = moerder_calise(rho1_problem, start, margin=MARGIN, max_iterations=3000)
+    assert abs(history[-1] - d.cost) / d.cost < 1e-4
+    assert d.cost <= history[-1] * (1 + 1e-9)
+
+
+def test_rho_continuation_schedule_and_errors(paper_problem):
+    from jflex._optimise import _continuation_rhos
+
+    # Decades from 1 down to (excluding) the problem's rho = 1e-6.
+    assert _continuation_rhos(paper_problem, "barrier-newton", True, default=False) == (1.0, 0.1, 0.01, 1e-3, 1e-4,
+                                                                                          1e-5)
+    assert _continuation_rhos(paper_problem, "barrier-newton", None, default=True) == _continuation_rhos(
+        paper_problem, "barrier-newton", True, default=False)
+    assert _continuation_rhos(paper_problem, "barrier-newton", None, default=False) == ()
+    assert _continuation_rhos(paper_problem, "barrier-newton", (1e-2, 1e-7), default=False) == (1e-2,)
+    with pytest.raises(ValueError, match="decreasing"):
+        _continuation_rhos(paper_problem, "barrier-newton", (1e-3, 1e-2), default=False)
+    with pytest.raises(ValueError, match="barrier-newton"):
+        design_compensator(paper_problem, "adam", np.zeros((4, 6)) + 1.0, rho_continuation=True)
