@@ -154,16 +154,19 @@ def main():
     problem = ltr_problem(s.A, s.B, s.C, full_state_design(s).K, obs, 1e-6)
     starts = make_starts(problem, args.starts, cache=os.path.join(out, f"optimiser_starts_{obs[0]}{obs[1]}.npz"))
     q = args.quick
+    newton = dict(max_iterations=200, max_inner=20) if q else dict(max_iterations=1500, max_inner=60)
     methods = {
-        "barrier-newton": dict(max_iterations=200, max_inner=20) if q else dict(max_iterations=1500, max_inner=60),
+        "barrier-newton + rho continuation (default)": dict(newton, rho_continuation=True),
+        "barrier-newton": newton,
         "lbfgs": dict(steps_per_stage=20 if q else 100),
         "adam": dict(steps_per_stage=50 if q else 500),
         "moerder-calise": dict(max_iterations=50 if q else 500),
     }
     per_start = []
 
-    def run_jflex(method, kw):
+    def run_jflex(name, kw):
         # First call on start 0 compiles; the second call on the same start is the run time.
+        method = name.split(" ")[0]
         t = time.perf_counter()
         design_compensator(problem, method, starts[0], **kw)
         first = time.perf_counter() - t
@@ -172,7 +175,7 @@ def main():
             if i == 0:
                 compile_s = max(first - d.wall_time_s, 0.0)
             J, kkt, ok, mc = assess(problem, d.G)
-            per_start.append(dict(method=f"jflex {method}", start=i, cost=J, kkt=kkt, success=ok, mc_fixed_point=mc,
+            per_start.append(dict(method=f"jflex {name}", start=i, cost=J, kkt=kkt, success=ok, mc_fixed_point=mc,
                                   run_s=d.wall_time_s, iterations=d.iterations, compile_s=compile_s))
             print(per_start[-1], flush=True)
 

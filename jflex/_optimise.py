@@ -148,29 +148,37 @@ class _TRState(eqx.Module):
     stalled: Array
 
 
-def _barrier_newton_run(
-    phi, G0, mu0, *, mu_factor, mu_final, inner_tol, max_inner, max_iterations, max_stages
-):
-    """Interior-point / trust-region Newton loop (jit- and vmap-compatible)."""
+def _trust_region_loop(phi, *, mu_factor, mu_final, inner_tol, max_inner, max_iterations, max_stages):
+    """(init, cond, body) of the interior-point / trust-region Newton loop on phi(G, mu).
+
+    `_barrier_newton_run` runs them in a `lax.while_loop` (jit-, vmap- and
+    `lax.map`-compatible); `_barrier_newton_host` drives the same body from
+    Python, one jitted iteration per call, which on CPU is about 20x faster:
+    XLA executes the exact-Hessian body (jacfwd of jacrev through the batched
+    Lyapunov solves) an order of magnitude slower inside a while loop than as a
+    standalone computation (measured: 2.2 ms standalone, 40-60 ms per iteration
+    in a loop).
+    """
     vg = jax.value_and_grad(phi)
     hess = jax.hessian(phi)
-    n = G0.size
 
     def rescale(G):
         a = jnp.abs(G)
         return a + 1e-3 * jnp.max(a) + 1e-12
 
-    f0 = phi(G0, mu0)
-    init = _TRState(
-        G=G0, f=f0, mu=mu0, radius=jnp.asarray(1.0), scale=rescale(G0), stage_iter=jnp.asarray(0),
-        iterations=jnp.asarray(0), stage=jnp.asarray(0), stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False),
-    )
+    def init(G0, mu0):
+        return _TRState(
+            G=G0, f=phi(G0, mu0), mu=jnp.asarray(mu0), radius=jnp.asarray(1.0), scale=rescale(G0),
+            stage_iter=jnp.asarray(0), iterations=jnp.asarray(0), stage=jnp.asarray(0),
+            stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False),
+        )
 
     def cond(st):
         done = (st.stage >= max_stages) | (st.iterations >= max_iterations) | ~jnp.isfinite(st.f)
         return ~done
 
     def body(st):
+        n = st.G.size
         f, g = vg(st.G, st.mu)
         H = hess(st.G, st.mu).reshape(n, n)
         s = st.scale.ravel()
@@ -207,8 +215,41 @@ def _barrier_newton_run(
             stalled=stalled,
         )
 
-    final = jax.lax.while_loop(cond, body, init)
-    return final
+    return init, cond, body
+
+
+def _barrier_newton_run(phi, G0, mu0, **loop_options):
+    """Interior-point / trust-region Newton loop in a `lax.while_loop` (jit- and vmap-compatible)."""
+    init, cond, body = _trust_region_loop(phi, **loop_options)
+    return jax.lax.while_loop(cond, body, init(G0, mu0))
+
+
+@eqx.filter_jit
+def _host_loop_init(make_phi, args, G0, mu0, loop_options):
+    init, cond, _ = _trust_region_loop(make_phi(*args), **dict(loop_options))
+    st = init(G0, mu0)
+    return st, cond(st)
+
+
+@eqx.filter_jit
+def _host_loop_step(make_phi, args, st, loop_options):
+    # No lax.cond around the body: inside control flow XLA runs it at the slow in-loop speed.
+    _, cond, body = _trust_region_loop(make_phi(*args), **dict(loop_options))
+    st = body(st)
+    return st, cond(st)
+
+
+def _barrier_newton_host(make_phi, args, G0, mu0, loop_options):
+    """The loop of `_barrier_newton_run` driven from Python, one jitted iteration per call.
+
+    ``make_phi(*args)`` returns phi(G, mu); ``args`` is a pytree (arrays traced,
+    so a new problem of the same shapes does not recompile); ``loop_options`` a
+    tuple of (name, value) pairs, ``max_iterations`` may be an array.
+    """
+    st, go = _host_loop_init(make_phi, args, G0, mu0, loop_options)
+    while bool(go):
+        st, go = _host_loop_step(make_phi, args, st, loop_options)
+    return st
 
 
 # --------------------------------------------------------------------------- stabilising start
@@ -252,8 +293,8 @@ def stabilising_start(
     return G, alpha < target_abscissa
 
 
-@eqx.filter_jit
-def _stabilise_stage(problem, G, c, inner):
+def _stabilise_phi(problem, c):
+    """log trace X_c, (A_c(G) - c I) X + X (.)^T + I = 0: finite iff alpha(A_c) < c (the mu argument is unused)."""
     n = problem.A_aug.shape[0]
     eye = jnp.eye(n)
 
@@ -263,8 +304,13 @@ def _stabilise_stage(problem, G, c, inner):
         X = solve_lyapunov(jnp.where(ok, Ac, -eye), eye, check=False)
         return jnp.where(ok, jnp.log(jnp.trace(X)), jnp.inf)
 
-    st = _barrier_newton_run(h, G, jnp.asarray(0.0), mu_factor=1.0, mu_final=0.0, inner_tol=1e-10,
-                             max_inner=inner, max_iterations=inner, max_stages=1)
+    return h
+
+
+def _stabilise_stage(problem, G, c, inner):
+    options = (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
+               ("mu_factor", 1.0), ("mu_final", 0.0))
+    st = _barrier_newton_host(_stabilise_phi, (problem, c), G, jnp.asarray(0.0), options)
     return st.G
 
 
@@ -439,6 +485,10 @@ def _barrier_options(options):
     return {**_BARRIER_DEFAULTS, **options}
 
 
+def _barrier_phi(obj, formulation, margin, max_pole_magnitude):
+    return lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude)
+
+
 def _barrier_newton_core(obj, G0, formulation, margin, max_pole_magnitude, opts, max_iterations=None):
     """One interior-point run from G0 (``max_iterations``, if given, a traced override of the option)."""
     opts = dict(opts)
@@ -450,9 +500,6 @@ def _barrier_newton_core(obj, G0, formulation, margin, max_pole_magnitude, opts,
     return _barrier_newton_run(phi, G0, mu0, **opts)
 
 
-_barrier_newton_solve = eqx.filter_jit(_barrier_newton_core)
-
-
 @eqx.filter_jit
 def _barrier_newton_many(obj, G0s, formulation, margin, max_pole_magnitude, opts):
     """`_barrier_newton_core` vmapped over a leading axis of starts G0s."""
@@ -461,10 +508,11 @@ def _barrier_newton_many(obj, G0s, formulation, margin, max_pole_magnitude, opts
 
 def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options):
     opts = _barrier_options(options)
-    max_iterations = jnp.asarray(opts.pop("max_iterations"))  # traced: a new budget does not recompile
-    st = _barrier_newton_solve(obj, G0, formulation, margin, max_pole_magnitude, tuple(sorted(opts.items())),
-                               max_iterations)
-    opts["max_iterations"] = int(max_iterations)
+    mu0 = opts["mu0"] * ltr_cost(obj.problem, G0, check=False)
+    loop_options = tuple(sorted((k, v) for k, v in opts.items() if k not in ("mu0", "max_iterations")))
+    # max_iterations traced: a new budget does not recompile.
+    loop_options += (("max_iterations", jnp.asarray(opts["max_iterations"])),)
+    st = _barrier_newton_host(_barrier_phi, (obj, formulation, margin, max_pole_magnitude), G0, mu0, loop_options)
     notes = []
     if bool(st.stalled):
         notes.append(f"stopped: trust region collapsed at barrier weight mu = {float(st.mu):.2e} "
