@@ -525,31 +525,44 @@ def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, option
 _OPTAX_DEFAULTS = dict(mu0=1e-2, mu_factor=0.2, mu_final=1e-10, steps_per_stage=None, learning_rate=1e-3)
 
 
-@eqx.filter_jit
-def _optax_stage(obj, x, scale, mu, formulation, margin, max_pole_magnitude, which, steps, learning_rate):
-    """`steps` optimiser steps on phi_mu(x * scale) from x; destabilising steps are rejected."""
+def _optax_parts(obj, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate):
     if which == "lbfgs":
         opt = optax.lbfgs(memory_size=20, linesearch=optax.scale_by_backtracking_linesearch(
             max_backtracking_steps=40, store_grad=True))
     else:
         opt = optax.adam(learning_rate)
     f = lambda x: _phi(obj, x * scale, mu, formulation, margin, max_pole_magnitude)  # noqa: E731
-    vg = optax.value_and_grad_from_state(f) if which == "lbfgs" else jax.value_and_grad(f)
+    return opt, f
 
-    def body(carry, _):
-        x, state, fx = carry
-        if which == "lbfgs":
-            value, grad = vg(x, state=state)
-            updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=f)
-        else:
-            value, grad = vg(x)
-            updates, state = opt.update(grad, state, x)
-        x_new = optax.apply_updates(x, updates)
-        f_new = f(x_new)
-        ok = jnp.isfinite(f_new) & jnp.all(jnp.isfinite(x_new))
-        return (jnp.where(ok, x_new, x), state, jnp.where(ok, f_new, fx)), None
 
-    (x, _, fx), _ = jax.lax.scan(body, (x, opt.init(x), f(x)), None, length=steps)
+@eqx.filter_jit
+def _optax_init(obj, x, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate):
+    opt, f = _optax_parts(obj, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate)
+    return opt.init(x), f(x)
+
+
+@eqx.filter_jit
+def _optax_step(obj, x, state, fx, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate):
+    """One optimiser step on phi_mu(x * scale); a step to a non-finite value (destabilising) is rejected."""
+    opt, f = _optax_parts(obj, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate)
+    if which == "lbfgs":
+        value, grad = optax.value_and_grad_from_state(f)(x, state=state)
+        updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=f)
+    else:
+        value, grad = jax.value_and_grad(f)(x)
+        updates, state = opt.update(grad, state, x)
+    x_new = optax.apply_updates(x, updates)
+    f_new = f(x_new)
+    ok = jnp.isfinite(f_new) & jnp.all(jnp.isfinite(x_new))
+    return jnp.where(ok, x_new, x), state, jnp.where(ok, f_new, fx)
+
+
+def _optax_stage(obj, x, scale, mu, formulation, margin, max_pole_magnitude, which, steps, learning_rate):
+    """`steps` optimiser steps on phi_mu(x * scale) from x, driven from Python (see `_trust_region_loop`)."""
+    args = (scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate)
+    state, fx = _optax_init(obj, x, *args)
+    for _ in range(steps):
+        x, state, fx = _optax_step(obj, x, state, fx, *args)
     return x, fx
 
 
