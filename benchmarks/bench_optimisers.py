@@ -2,7 +2,7 @@
 
 jflex methods (barrier-newton, the default; optax L-BFGS; optax Adam;
 Moerder-Calise), each run start by start through `design_compensator`, against a
-plain scipy reference: L-BFGS-B with scipy.linalg.solve_continuous_lyapunov and
+plain scipy reference: BFGS with scipy.linalg.solve_continuous_lyapunov and
 the analytic gradients of eq. (22c) and of the barrier, on the same barrier
 function and mu schedule. Compile time is reported apart from run time (jflex:
 first call on start 0 minus the second call on it). Success = a feasible point
@@ -39,6 +39,11 @@ from jflex._optimise import (
 )
 
 MARGIN = 0.01
+METHOD = "BFGS"
+
+
+def OPTIONS(maxiter):  # noqa: N802
+    return dict(maxiter=maxiter, gtol=1e-12)
 
 
 def make_starts(problem, n, seed=0, spread=0.5, cache=None):
@@ -74,7 +79,11 @@ def make_starts(problem, n, seed=0, spread=0.5, cache=None):
 
 
 def scipy_reference(problem, G0, mu0=1e-2, mu_factor=0.2, mu_final=1e-10, maxiter=200):
-    """L-BFGS-B on J + mu log trace X_margin with scipy Lyapunov solves and analytic gradients."""
+    """scipy BFGS on J + mu log trace X_margin (scipy Lyapunov solves, analytic gradients), same mu schedule.
+
+    (L-BFGS-B was tried first: its first trial step leaves the feasible set and its line search does not
+    recover from the 1e30 returned there, so every stage ended after one iteration at the start cost.)
+    """
     At, Bt, Ct, Q, R, X0 = (np.asarray(m) for m in (problem.A_aug, problem.B_aug, problem.C_aug, problem.Q,
                                                     problem.R, problem.X0))
     n = At.shape[0]
@@ -102,7 +111,7 @@ def scipy_reference(problem, G0, mu0=1e-2, mu_factor=0.2, mu_final=1e-10, maxite
     mu = mu0 * phi(x, 0.0)[0]
     iterations = 0
     while True:
-        r = scipy.optimize.minimize(phi, x, args=(mu,), jac=True, method="L-BFGS-B", options=dict(maxiter=maxiter))
+        r = scipy.optimize.minimize(phi, x, args=(mu,), jac=True, method=METHOD, options=OPTIONS(maxiter))
         x, iterations = r.x, iterations + r.nit
         if mu * mu_factor < mu_final * abs(r.fun):
             break
@@ -127,14 +136,15 @@ def plot_costs(path, per_start, methods):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.8))
+    fig, ax = plt.subplots(figsize=(9, 4))
     for i, m in enumerate(methods):
         J = np.array([r["cost"] for r in per_start if r["method"] == m])
         J = J[np.isfinite(J)]
         ax.scatter(J, np.full(J.size, i) + np.linspace(-0.15, 0.15, J.size), s=18)
     ax.set_yticks(range(len(methods)), methods)
-    ax.set_xlabel("final cost J (eq. 21), lower is better")
-    ax.set_title("Compensator optimisers from the same stabilising starts (one dot per start)")
+    ax.set_xscale("log")
+    ax.set_xlabel("final cost J (eq. 21, log scale), lower is better")
+    ax.set_title("Optimisers from the same stabilising starts (one dot per start)")
     ax.grid(True, axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -186,7 +196,7 @@ def main():
         G, it = scipy_reference(problem, G0, maxiter=50 if q else 200)
         run_s = time.perf_counter() - t
         J, kkt, ok, mc = assess(problem, G)
-        per_start.append(dict(method="scipy L-BFGS-B (reference)", start=i, cost=J, kkt=kkt, success=ok,
+        per_start.append(dict(method="scipy BFGS (reference)", start=i, cost=J, kkt=kkt, success=ok,
                               mc_fixed_point=mc, run_s=run_s, iterations=it, compile_s=0.0))
         print(per_start[-1], flush=True)
 
