@@ -35,8 +35,13 @@ def _spd(rng, n):
 
 
 @pytest.fixture(scope="session")
-def systems(rng):
-    """Random stable A, SPD Q, B (n x 2 or so), SPD R for each size."""
+def systems():
+    """Random stable A, SPD Q, B (n x 2 or so), SPD R for each size.
+
+    Drawn from their own seeded generator, not the session ``rng``: the draw must not
+    depend on which tests ran before (the test order changes with the suite).
+    """
+    rng = np.random.default_rng(1)
     out = {}
     for n in SIZES:
         m = max(1, n // 4)
@@ -85,10 +90,16 @@ def _lyap_objective(A0, Q0, dA, dQ, W):
 
 
 @pytest.fixture(scope="session")
-def lyap_problem(systems, rng):
+def lyap_problem(systems):
     n = 8
     A0, Q0 = systems[n]["A"], systems[n]["Q"]
+    rng = np.random.default_rng(2)
     dA, dQ, W = (rng.standard_normal((n, n)) for _ in range(3))
+    # Scale the direction so that A0 + g dA stays well inside the stable region for |g| <= 0.1
+    # (||0.1 dA||_2 = a tenth of A0's distance to instability): the finite differences then
+    # measure the derivative, not the blow-up of X near the boundary.
+    distance = -np.max(np.linalg.eigvals(A0).real)
+    dA *= distance / np.linalg.norm(dA, 2)
     return _lyap_objective(A0, Q0, dA, dQ, W), np.array([0.05, -0.1])
 
 
