@@ -1,6 +1,12 @@
-"""Shared test set-up: float64 on, and fixtures built once per session."""
+"""Shared test set-up: float64 on, the legacy XLA CPU runtime, and fixtures built once per session."""
 
-import jax
+from jflex._runtime import use_legacy_cpu_runtime
+
+# Before any JAX computation: see jflex/_runtime.py (the thunk runtime is ~20x slower on the
+# optimiser's Newton step inside loops and deadlocks on its vmapped form with one intra-op thread).
+use_legacy_cpu_runtime()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
