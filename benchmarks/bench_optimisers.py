@@ -43,11 +43,6 @@ from jflex._optimise import (
 )
 
 MARGIN = 0.01
-METHOD = "BFGS"
-
-
-def OPTIONS(maxiter):  # noqa: N802
-    return dict(maxiter=maxiter, gtol=1e-12)
 
 
 def make_starts(problem, n, seed=0, spread=0.5, cache=None):
@@ -115,7 +110,8 @@ def scipy_reference(problem, G0, mu0=1e-2, mu_factor=0.2, mu_final=1e-10, maxite
     mu = mu0 * phi(x, 0.0)[0]
     iterations = 0
     while True:
-        r = scipy.optimize.minimize(phi, x, args=(mu,), jac=True, method=METHOD, options=OPTIONS(maxiter))
+        r = scipy.optimize.minimize(phi, x, args=(mu,), jac=True, method="BFGS",
+                                    options=dict(maxiter=maxiter, gtol=1e-12))
         x, iterations = r.x, iterations + r.nit
         if mu * mu_factor < mu_final * abs(r.fun):
             break

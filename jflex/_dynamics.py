@@ -231,7 +231,6 @@ def _mass_matrix(model: ArmModel, theta):
     d1, d2 = theta[2:4], theta[4:6]
     slope1, slope2 = modes.dphi_e[0], modes.dphi_e[1]
     beta = theta[1] + slope1 @ d1
-    c, s = jnp.cos(beta), jnp.sin(beta)
     J_p = p.payload_inertia
     zeros2 = jnp.zeros(2)
     one, zero = jnp.ones(()), jnp.zeros(())
@@ -255,7 +254,7 @@ def _mass_matrix(model: ArmModel, theta):
         jnp.concatenate([-(ii.modal[1] @ d2)[None], zeros2]),
         jnp.concatenate([ii.first[1][None], ii.modal[1]]),
     ])
-    R = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+    R = _rot(beta)
     C = E.T @ (R @ G) @ A
     M = _SELECT_LINK1.T @ M1 @ _SELECT_LINK1 + A.T @ M2 @ A + C + C.T
     return M + p.hub_inertias[0] * _E_Q1_Q1
@@ -325,8 +324,7 @@ def _nonlinear_forces(model: ArmModel, theta, theta_dot):
     a2_dot = q1_dot + q2_dot + slope1 @ d1_dot
     beta = theta[1] + slope1 @ d1
     beta_dot = a2_dot - q1_dot
-    c, s = jnp.cos(beta), jnp.sin(beta)
-    R = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+    R = _rot(beta)
     rot90 = lambda v: jnp.stack([-v[1], v[0]])  # noqa: E731  (J v)
 
     Phi1_d1 = ii.modal_gram[0] @ d1

@@ -33,7 +33,7 @@ from ._batch import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
 from ._compensator import CompensatorStructure, closed_loop, ltr_cost, ltr_problem
 from ._dynamics import ArmModel, arm_model
 from ._linalg import lqr
-from ._optimise import KKT_TOLERANCE, _barrier_newton_run, _feasible, _Objective, _phi
+from ._optimise import KKT_TOLERANCE, _barrier_newton_run, _barrier_phi, _feasible, _Objective, _phi
 from ._params import ArmParams
 from ._sweep import CompensatorController, SweepResult, _scaled_plant, as_controller, check_grid, sweep
 from ._timescale import fast_subsystem, two_time_scale
@@ -163,7 +163,7 @@ def _schedule_kernel(q2, static):
     G0 = start.G
     obj = _Objective(problem, G0)
     ok0 = _feasible(obj, G0, margin, None)
-    phi = lambda G, mu: _phi(obj, G, mu, "margin", margin, None)  # noqa: E731
+    phi = _barrier_phi(obj, "margin", margin, None)
     mu0 = opts["mu0"] * ltr_cost(problem, jnp.where(ok0, G0, 0.0), check=False)
     st = _barrier_newton_run(
         phi, G0, jnp.where(ok0, mu0, 1.0), mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],

@@ -21,7 +21,10 @@ iff all poles lie inside that disc), is minimised for a decreasing sequence of
 mu by a trust-region Newton method with the exact Hessian (jax.hessian through
 `solve_lyapunov`), in coordinates relative to the gains of each stage (the gains
 reach 1e4 to 1e7 at rho = 1e-6). Every trial point that violates the margin is
-rejected. The whole loop is a `lax.while_loop`: it jits and vmaps over starts.
+rejected. The loop's body is one jitted function driven from Python (see
+`_trust_region_loop`); `_barrier_newton_run` runs the same body in a
+`lax.while_loop` for callers that need it inside a compiled batch (the gain
+schedule and the multi-model design of `jflex._multimodel`).
 
 Other methods, on the same barrier function and mu schedule (optax L-BFGS with
 backtracking line search, optax Adam) or on J itself (Moerder-Calise fixed
@@ -487,23 +490,6 @@ def _barrier_options(options):
 
 def _barrier_phi(obj, formulation, margin, max_pole_magnitude):
     return lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude)
-
-
-def _barrier_newton_core(obj, G0, formulation, margin, max_pole_magnitude, opts, max_iterations=None):
-    """One interior-point run from G0 (``max_iterations``, if given, a traced override of the option)."""
-    opts = dict(opts)
-    if max_iterations is not None:
-        opts["max_iterations"] = max_iterations
-    phi = lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude)  # noqa: E731
-    J0 = ltr_cost(obj.problem, G0, check=False)
-    mu0 = opts.pop("mu0") * J0
-    return _barrier_newton_run(phi, G0, mu0, **opts)
-
-
-@eqx.filter_jit
-def _barrier_newton_many(obj, G0s, formulation, margin, max_pole_magnitude, opts):
-    """`_barrier_newton_core` vmapped over a leading axis of starts G0s."""
-    return jax.vmap(lambda G0: _barrier_newton_core(obj, G0, formulation, margin, max_pole_magnitude, opts))(G0s)
 
 
 def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options):
