@@ -23,10 +23,6 @@ import csv
 import os
 import time
 
-from jflex._runtime import use_legacy_cpu_runtime  # noqa: E402
-
-use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
-
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg

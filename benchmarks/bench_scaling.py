@@ -15,10 +15,6 @@ from __future__ import annotations
 import argparse
 import time
 
-from jflex._runtime import use_legacy_cpu_runtime  # noqa: E402
-
-use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
-
 import jax
 import numpy as np
 from bench_sweep import write_tables

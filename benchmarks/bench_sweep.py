@@ -22,10 +22,6 @@ import os
 import time
 
 import control
-from jflex._runtime import use_legacy_cpu_runtime  # noqa: E402
-
-use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
-
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -11,10 +11,6 @@ import json
 import os
 import sys
 
-from jflex._runtime import use_legacy_cpu_runtime  # noqa: E402
-
-use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
-
 from jflex._design_report import paper_fast_design_section, write_fig2
 
 

@@ -16,10 +16,6 @@ import os
 
 import numpy as np
 
-from jflex._runtime import use_legacy_cpu_runtime  # noqa: E402
-
-use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
-
 import jflex
 from jflex._compensator import CompensatorStructure
 from jflex._multimodel import gain_schedule, multi_model_design, plot_gain_schedule

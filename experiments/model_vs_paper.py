@@ -23,10 +23,6 @@ from __future__ import annotations
 
 import itertools
 
-from jflex._runtime import use_legacy_cpu_runtime  # noqa: E402
-
-use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
-
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -12,10 +12,6 @@ import os
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
-from jflex._runtime import use_legacy_cpu_runtime  # noqa: E402
-
-use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
-
 from jflex._report import to_jsonable  # noqa: E402
 from jflex._sim_report import simulation_section  # noqa: E402
 

@@ -10,10 +10,6 @@ import argparse
 
 import numpy as np
 
-from jflex._runtime import use_legacy_cpu_runtime  # noqa: E402
-
-use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
-
 import jflex
 from jflex._compensator import CompensatorStructure
 from jflex._sweep import CompensatorController, sweep_command

@@ -217,8 +217,9 @@ def gain_schedule(
         mode: "map" (default): the batch is split over the devices (shard_map) and
             each device runs its elements one after the other (``lax.map``) inside
             one compiled call; "vmap": ``jax.vmap`` of the whole optimiser (with
-            jax 0.10.2 on CPU the vmapped ``while_loop`` of the interior-point
-            method hangs in execution, see the README; use it on GPU).
+            jaxlib 0.10.2 on CPU the vmapped optimiser deadlocks: its batched
+            LAPACK calls wait on each other in XLA's thread pool, see the
+            README; use it on GPU).
         **options: optimiser options (`BATCH_DEFAULTS`).
 
     Returns:
@@ -329,7 +330,7 @@ def _stack(trees):
 @eqx.filter_jit
 def _multi_model_run(objs, G0, margin, temperature, aggregate, opts):
     # A Python loop over the configurations (unrolled), not a vmap: a vmap inside the
-    # while_loop body hangs in execution on CPU with jax 0.10.2 (see gain_schedule).
+    # while_loop body deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see gain_schedule).
     def phi(G, mu):
         values = jnp.stack([_phi(obj, G, mu, "margin", margin, None) for obj in objs])
         if aggregate == "sum":

@@ -156,11 +156,9 @@ def _trust_region_loop(phi, *, mu_factor, mu_final, inner_tol, max_inner, max_it
 
     `_barrier_newton_run` runs them in a `lax.while_loop` (jit-, vmap- and
     `lax.map`-compatible); `_barrier_newton_host` drives the same body from
-    Python, one jitted iteration per call, which on CPU is about 20x faster:
-    XLA executes the exact-Hessian body (jacfwd of jacrev through the batched
-    Lyapunov solves) an order of magnitude slower inside a while loop than as a
-    standalone computation (measured: 2.2 ms standalone, 40-60 ms per iteration
-    in a loop).
+    Python, one jitted iteration per call (measured on CPU, jax 0.10.2, the
+    whole default design of the paper problem (2, 2), 1507 iterations: 9.0 s
+    host-driven against 11.5 s in a compiled while loop).
     """
     vg = jax.value_and_grad(phi)
     hess = jax.hessian(phi)

@@ -54,9 +54,6 @@ def _sweep(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``jflex`` console script."""
-    from ._runtime import use_legacy_cpu_runtime
-
-    use_legacy_cpu_runtime()  # before any JAX computation (jflex/_runtime.py)
     parser = argparse.ArgumentParser(prog="jflex", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     rep = sub.add_parser("reproduce", help="reproduce the paper: report.json, report.md and the figures")

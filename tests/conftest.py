@@ -1,17 +1,11 @@
-"""Shared test set-up: float64 on, the legacy XLA CPU runtime, and fixtures built once per session."""
+"""Shared test set-up: float64 on, and fixtures built once per session."""
 
-from jflex._runtime import use_legacy_cpu_runtime
-
-# Before any JAX computation: see jflex/_runtime.py (the thunk runtime is ~20x slower on the
-# optimiser's Newton step inside loops and deadlocks on its vmapped form with one intra-op thread).
-use_legacy_cpu_runtime()
-
-import jax  # noqa: E402
+import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import numpy as np
+import pytest
 
 
 @pytest.fixture(scope="session")
