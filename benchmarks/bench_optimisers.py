@@ -147,18 +147,138 @@ def plot_costs(path, per_start, methods):
     plt.close(fig)
 
 
+def time_to_cost(problem, iterates, target):
+    """Seconds after which an iterate first has J <= target (J of eq. 21 at the problem's rho), or nan."""
+    for t, G in iterates:
+        if float(ltr_cost(problem, jnp.asarray(G), check=False)) <= target * (1 + 1e-9):
+            return t
+    return float("nan")
+
+
+def run_methods(problem, starts, methods, *, scipy_maxiter, label="paper"):
+    """Every method from every start, then the scipy reference; one dict per (method, start)."""
+    per_start = []
+    reference = []
+    for i, G0 in enumerate(starts):
+        t = time.perf_counter()
+        G, it = scipy_reference(problem, G0, maxiter=scipy_maxiter)
+        run_s = time.perf_counter() - t
+        J, kkt, ok, mc = assess(problem, G)
+        reference.append(dict(problem=label, method="scipy BFGS (reference)", start=i, cost=J, kkt=kkt, success=ok,
+                              mc_fixed_point=mc, run_s=run_s, iterations=it, compile_s=0.0,
+                              t_to_scipy_cost=run_s))
+        print(reference[-1], flush=True)
+    for name, kw in methods.items():
+        # First call on start 0 compiles; the second call on the same start is the run time.
+        method = name.split(" ")[0]
+        record = method == "barrier-newton"
+        t = time.perf_counter()
+        design_compensator(problem, method, starts[0], **kw)
+        first = time.perf_counter() - t
+        for i, G0 in enumerate(starts):
+            d = design_compensator(problem, method, G0, record_iterates=record, **kw)
+            if i == 0:
+                compile_s = max(first - d.wall_time_s, 0.0)
+            J, kkt, ok, mc = assess(problem, d.G)
+            reach = (time_to_cost(problem, d.history["iterates"], reference[i]["cost"]) if record
+                     else float("nan"))
+            per_start.append(dict(problem=label, method=f"jflex {name}", start=i, cost=J, kkt=kkt, success=ok,
+                                  mc_fixed_point=mc, run_s=d.wall_time_s, iterations=d.iterations,
+                                  compile_s=compile_s, t_to_scipy_cost=reach))
+            print(per_start[-1], flush=True)
+    return per_start + reference
+
+
+def summarise(per_start):
+    """One row per method: times, costs, success; speed-ups against the reference of the same start."""
+    names = list(dict.fromkeys(r["method"] for r in per_start))
+    ref = {(r["problem"], r["start"]): r for r in per_start if r["method"].startswith("scipy")}
+    rows = []
+    for m in names:
+        rs = [r for r in per_start if r["method"] == m]
+        costs = np.array([r["cost"] for r in rs])
+        reach = np.array([r["t_to_scipy_cost"] for r in rs])
+        speed = np.array([ref[(r["problem"], r["start"])]["run_s"] / r["t_to_scipy_cost"] for r in rs])
+        reached = np.isfinite(reach)
+        rows.append(dict(
+            method=m, starts=len(rs), compile_s=rs[0]["compile_s"],
+            run_s_median=float(np.median([r["run_s"] for r in rs])),
+            iterations_mean=float(np.mean([r["iterations"] for r in rs])), cost_best=float(np.min(costs)),
+            cost_median=float(np.median(costs)), kkt_best=float(min(r["kkt"] for r in rs)),
+            success_rate=float(np.mean([r["success"] for r in rs])),
+            at_most_scipy_cost=float(np.mean([r["cost"] <= ref[(r["problem"], r["start"])]["cost"] * (1 + 1e-9)
+                                              for r in rs])),
+            mc_fixed_point_rate=float(np.mean([r["mc_fixed_point"] < 1e-6 for r in rs])),
+            reached_scipy_cost=float(np.mean(reached)),
+            t_to_scipy_cost_median=float(np.median(reach[reached])) if reached.any() else float("nan"),
+            speedup_to_scipy_cost_median=float(np.median(speed[reached])) if reached.any() else float("nan"),
+        ))
+    return rows
+
+
+def write_tables(out, stem, per_start, rows, caption):
+    with open(os.path.join(out, f"{stem}_per_start.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, list(per_start[0]))
+        w.writeheader()
+        w.writerows(per_start)
+    with open(os.path.join(out, f"{stem}.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    t_ref = rows[-1]["run_s_median"]
+    lines = [caption, "",
+             "| method | compile (s) | run per start, median (s) | speed-up vs scipy (whole run) | iterations (mean) "
+             "| best J | median J | best KKT | success | J <= scipy | reaches scipy's J | time to scipy's J, median (s) "
+             "| speed-up to scipy's J, median | MC fixed point |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        reach = "-" if np.isnan(r["t_to_scipy_cost_median"]) else f"{r['t_to_scipy_cost_median']:.3g}"
+        speed = "-" if np.isnan(r["speedup_to_scipy_cost_median"]) else f"{r['speedup_to_scipy_cost_median']:.1f}x"
+        recorded = "barrier-newton" in r["method"] or r["method"].startswith("scipy")
+        share = f"{r['reached_scipy_cost']:.0%}" if recorded else "-"
+        lines.append(f"| {r['method']} | {r['compile_s']:.1f} | {r['run_s_median']:.2f} | "
+                     f"{t_ref / r['run_s_median']:.2f}x | {r['iterations_mean']:.0f} | {r['cost_best']:.6g} | "
+                     f"{r['cost_median']:.6g} | {r['kkt_best']:.1e} | {r['success_rate']:.0%} | "
+                     f"{r['at_most_scipy_cost']:.0%} | {share} | {reach} | {speed} | {r['mc_fixed_point_rate']:.0%} |")
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(out, f"{stem}.md"), "w") as f:
+        f.write(text)
+    print(text)
+
+
+def random_subsystems(n, seed=1):
+    """n seeded random fast subsystems: the paper_mu arm with payload x U(0.5, 2), EI x U(0.5, 2),
+    at q2 ~ U(-60, 60) deg, each in its own time scale (`jflex.fast_subsystem`)."""
+    rng = np.random.default_rng(seed)
+    nominal = jflex.ArmParams.paper_mu()
+    out = []
+    for _ in range(n):
+        payload, ei, q2 = rng.uniform(0.5, 2.0), rng.uniform(0.5, 2.0), rng.uniform(-np.pi / 3, np.pi / 3)
+        params = nominal.replace(payload_mass=payload * float(nominal.payload_mass)).scale_stiffness(ei)
+        out.append((dict(payload_factor=payload, stiffness_scale=ei, q2=q2),
+                    jflex.fast_subsystem(jflex.arm_model(params), q2)))
+    return out
+
+
+CAPTION_NOTES = ("Success: feasible with relative KKT residual <= 1e-6. J <= scipy: share of starts where the method "
+                 "ends at most at the reference's cost from the same start. Time to scipy's J: wall time (from the "
+                 "call, compile excluded) until the method's iterate first has J at most the reference's final J "
+                 "from the same start (barrier-newton methods record their iterates; J evaluated afterwards); "
+                 "speed-up to scipy's J: the reference's whole run time over that time. MC fixed point: one "
+                 "Moerder-Calise step from the final point moves J by < 1e-6 relative.")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--starts", type=int, default=16)
     ap.add_argument("--obs", default="2,2")
+    ap.add_argument("--random", type=int, default=0, help="also run N seeded random fast subsystems (issue 4)")
+    ap.add_argument("--skip-paper", action="store_true", help="only the random subsystems")
     ap.add_argument("--quick", action="store_true", help="small iteration budgets (smoke run)")
     args = ap.parse_args()
     obs = tuple(int(c) for c in args.obs.split(","))
     out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
     os.makedirs(out, exist_ok=True)
-    s = jflex.paper_fast_subsystem()
-    problem = ltr_problem(s.A, s.B, s.C, full_state_design(s).K, obs, 1e-6)
-    starts = make_starts(problem, args.starts, cache=os.path.join(out, f"optimiser_starts_{obs[0]}{obs[1]}.npz"))
     q = args.quick
     newton = dict(max_iterations=200, max_inner=20) if q else dict(max_iterations=1500, max_inner=60)
     methods = {
@@ -168,74 +288,40 @@ def main():
         "adam": dict(steps_per_stage=50 if q else 500),
         "moerder-calise": dict(max_iterations=50 if q else 500),
     }
-    per_start = []
-
-    def run_jflex(name, kw):
-        # First call on start 0 compiles; the second call on the same start is the run time.
-        method = name.split(" ")[0]
-        t = time.perf_counter()
-        design_compensator(problem, method, starts[0], **kw)
-        first = time.perf_counter() - t
-        for i, G0 in enumerate(starts):
-            d = design_compensator(problem, method, G0, **kw)
-            if i == 0:
-                compile_s = max(first - d.wall_time_s, 0.0)
-            J, kkt, ok, mc = assess(problem, d.G)
-            per_start.append(dict(method=f"jflex {name}", start=i, cost=J, kkt=kkt, success=ok, mc_fixed_point=mc,
-                                  run_s=d.wall_time_s, iterations=d.iterations, compile_s=compile_s))
-            print(per_start[-1], flush=True)
-
-    for method, kw in methods.items():
-        run_jflex(method, kw)
-    for i, G0 in enumerate(starts):
-        t = time.perf_counter()
-        G, it = scipy_reference(problem, G0, maxiter=50 if q else 200)
-        run_s = time.perf_counter() - t
-        J, kkt, ok, mc = assess(problem, G)
-        per_start.append(dict(method="scipy BFGS (reference)", start=i, cost=J, kkt=kkt, success=ok,
-                              mc_fixed_point=mc, run_s=run_s, iterations=it, compile_s=0.0))
-        print(per_start[-1], flush=True)
-
-    with open(os.path.join(out, "bench_optimisers_per_start.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, list(per_start[0]))
-        w.writeheader()
-        w.writerows(per_start)
-    names = list(dict.fromkeys(r["method"] for r in per_start))
-    ref = {r["start"]: r for r in per_start if r["method"] == names[-1]}
-    rows = []
-    for m in names:
-        rs = [r for r in per_start if r["method"] == m]
-        costs = np.array([r["cost"] for r in rs])
-        rows.append(dict(
-            method=m, starts=len(rs), compile_s=rs[0]["compile_s"], run_s_median=float(np.median([r["run_s"] for r in rs])),
-            iterations_mean=float(np.mean([r["iterations"] for r in rs])), cost_best=float(np.min(costs)),
-            cost_median=float(np.median(costs)), kkt_best=float(min(r["kkt"] for r in rs)),
-            success_rate=float(np.mean([r["success"] for r in rs])),
-            at_most_scipy_cost=float(np.mean([r["cost"] <= ref[r["start"]]["cost"] * (1 + 1e-9) for r in rs])),
-            mc_fixed_point_rate=float(np.mean([r["mc_fixed_point"] < 1e-6 for r in rs])),
-        ))
-    with open(os.path.join(out, "bench_optimisers.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    plot_costs(os.path.join(out, "bench_optimisers_costs.png"), per_start, names)
-    t_ref = rows[-1]["run_s_median"]
-    lines = [f"Compensator optimisers, paper problem obs_indices {obs}, rho 1e-6, margin 0.01, {len(starts)} "
-             f"stabilising starts (the default start and log-normal perturbations of it), CPU, one thread"
-             f"{' (quick budgets)' if q else ''}. Success: feasible with relative KKT residual <= 1e-6. "
-             "J <= scipy: share of starts where the method ends at most at the reference's cost from the same start. "
-             "MC fixed point: one Moerder-Calise step from the final point moves J by < 1e-6 relative.", "",
-             "| method | compile (s) | run per start, median (s) | speed-up vs scipy | iterations (mean) | best J "
-             "| median J | best KKT | success | J <= scipy | MC fixed point |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['method']} | {r['compile_s']:.1f} | {r['run_s_median']:.2f} | "
-                     f"{t_ref / r['run_s_median']:.2f}x | {r['iterations_mean']:.0f} | {r['cost_best']:.6g} | "
-                     f"{r['cost_median']:.6g} | {r['kkt_best']:.1e} | {r['success_rate']:.0%} | "
-                     f"{r['at_most_scipy_cost']:.0%} | {r['mc_fixed_point_rate']:.0%} |")
-    text = "\n".join(lines) + "\n"
-    with open(os.path.join(out, "bench_optimisers.md"), "w") as f:
-        f.write(text)
-    print(text)
+    scipy_maxiter = 50 if q else 200
+    if not args.skip_paper:
+        s = jflex.paper_fast_subsystem()
+        problem = ltr_problem(s.A, s.B, s.C, full_state_design(s).K, obs, 1e-6)
+        starts = make_starts(problem, args.starts, cache=os.path.join(out, f"optimiser_starts_{obs[0]}{obs[1]}.npz"))
+        per_start = run_methods(problem, starts, methods, scipy_maxiter=scipy_maxiter)
+        rows = summarise(per_start)
+        plot_costs(os.path.join(out, "bench_optimisers_costs.png"), per_start, [r["method"] for r in rows])
+        write_tables(out, "bench_optimisers", per_start, rows,
+                     f"Compensator optimisers, paper problem obs_indices {obs}, rho 1e-6, margin 0.01, "
+                     f"{len(starts)} stabilising starts (the default start and log-normal perturbations of it), "
+                     f"CPU, one thread{' (quick budgets)' if q else ''}. " + CAPTION_NOTES)
+    if args.random:
+        per_start, info = [], []
+        subset = {k: methods[k] for k in ("barrier-newton + rho continuation (default)", "barrier-newton",
+                                          "moerder-calise")}
+        for k, (meta, plant) in enumerate(random_subsystems(args.random)):
+            problem = ltr_problem(plant.A, plant.B, plant.C, full_state_design(plant).K, obs, 1e-6)
+            G0, ok = stabilising_start(problem)
+            info.append(dict(meta, stabilised=ok))
+            print(f"random subsystem {k}: {meta}, stabilised={ok}", flush=True)
+            if not ok:
+                continue
+            rows_k = run_methods(problem, np.asarray(G0)[None], subset, scipy_maxiter=scipy_maxiter, label=f"random{k}")
+            for r in rows_k:
+                r["start"] = 0
+            per_start.extend(rows_k)
+        rows = summarise(per_start)
+        write_tables(out, "bench_optimisers_random", per_start, rows,
+                     f"Compensator optimisers on {args.random} seeded random fast subsystems (paper_mu arm, payload "
+                     f"and EI x U(0.5, 2), q2 ~ U(-60, 60) deg; obs_indices {obs}, rho 1e-6, margin 0.01), one "
+                     f"stabilising start each (stabilising_start from G = 0; {sum(i['stabilised'] for i in info)} "
+                     f"of {len(info)} stabilised), CPU, one thread{' (quick budgets)' if q else ''}; the statistics "
+                     "run over the subsystems. " + CAPTION_NOTES)
 
 
 if __name__ == "__main__":

@@ -240,16 +240,19 @@ def _host_loop_step(make_phi, args, st, loop_options):
     return st, cond(st)
 
 
-def _barrier_newton_host(make_phi, args, G0, mu0, loop_options):
+def _barrier_newton_host(make_phi, args, G0, mu0, loop_options, on_step=None):
     """The loop of `_barrier_newton_run` driven from Python, one jitted iteration per call.
 
     ``make_phi(*args)`` returns phi(G, mu); ``args`` is a pytree (arrays traced,
     so a new problem of the same shapes does not recompile); ``loop_options`` a
-    tuple of (name, value) pairs, ``max_iterations`` may be an array.
+    tuple of (name, value) pairs, ``max_iterations`` may be an array;
+    ``on_step(state)``, if given, is called after every iteration.
     """
     st, go = _host_loop_init(make_phi, args, G0, mu0, loop_options)
     while bool(go):
         st, go = _host_loop_step(make_phi, args, st, loop_options)
+        if on_step is not None:
+            on_step(st)
     return st
 
 
@@ -490,13 +493,14 @@ def _barrier_phi(obj, formulation, margin, max_pole_magnitude):
     return lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude)
 
 
-def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options):
+def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options, on_step=None):
     opts = _barrier_options(options)
     mu0 = opts["mu0"] * ltr_cost(obj.problem, G0, check=False)
     loop_options = tuple(sorted((k, v) for k, v in opts.items() if k not in ("mu0", "max_iterations")))
     # max_iterations traced: a new budget does not recompile.
     loop_options += (("max_iterations", jnp.asarray(opts["max_iterations"])),)
-    st = _barrier_newton_host(_barrier_phi, (obj, formulation, margin, max_pole_magnitude), G0, mu0, loop_options)
+    st = _barrier_newton_host(_barrier_phi, (obj, formulation, margin, max_pole_magnitude), G0, mu0, loop_options,
+                              on_step)
     notes = []
     if bool(st.stalled):
         notes.append(f"stopped: trust region collapsed at barrier weight mu = {float(st.mu):.2e} "
@@ -663,6 +667,7 @@ def design_compensator(
     max_pole_magnitude: float | None = None,
     tol: float = KKT_TOLERANCE,
     rho_continuation: bool | tuple[float, ...] | None = None,
+    record_iterates: bool = False,
     **options,
 ) -> CompensatorDesign:
     """Design the fixed-order LTR compensator (paper Section 3).
@@ -694,6 +699,10 @@ def design_compensator(
             down to rho = 1e-6 ends at a lower J than starting at 1e-6 (paper
             problem (2, 2): 16.1 against 23.5 in a 300-iteration test).
             Each stage runs at most ``CONTINUATION_STAGE_ITERATIONS``.
+        record_iterates: barrier-newton only: keep every iterate, as
+            ``history["iterates"]``, a list of (seconds since the call began, G)
+            (for time-to-target benchmarks; the costs are not evaluated during
+            the run).
         options: method options (mu0, mu_factor, mu_final, inner_tol,
             max_inner, max_iterations for the interior point; steps_per_stage,
             learning_rate for optax; max_iterations for Moerder-Calise).
@@ -729,6 +738,14 @@ def design_compensator(
             raise ValueError(f"G0 has a closed-loop pole of magnitude {np.max(np.abs(ev)):.6g} > {max_pole_magnitude}")
     obj = _Objective(problem, jnp.asarray(G0))
     history = None
+    if record_iterates and method != "barrier-newton":
+        raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
+    iterates = []
+
+    def record(st):
+        iterates.append((time.perf_counter() - t0, np.asarray(st.G)))
+
+    on_step = record if record_iterates else None
     if method == "barrier-newton":
         stages, iterations = [], 0
         for rho in rhos:
@@ -737,15 +754,18 @@ def design_compensator(
             stage_options = {**options, "max_iterations": min(options.get("max_iterations", 10**9),
                                                                CONTINUATION_STAGE_ITERATIONS)}
             G0, its, _, _ = _run_barrier_newton(_Objective(stage_problem, jnp.asarray(G0)), G0, formulation, margin,
-                                                max_pole_magnitude, stage_options)
+                                                max_pole_magnitude, stage_options, on_step)
             iterations += its
             stages.append(dict(rho=float(rho), cost=float(ltr_cost(stage_problem, G0, check=False)), iterations=its))
         if rhos:
             notes.append("rho continuation " + ", ".join(f"{s['rho']:g} (J {s['cost']:.4g})" for s in stages))
             obj = _Objective(problem, jnp.asarray(G0))
-        G, its, more, history = _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options)
+        G, its, more, history = _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options,
+                                                    on_step)
         iterations += its
         history = dict(history, continuation=stages)
+        if record_iterates:
+            history["iterates"] = iterates
         notes.extend(more)
     elif method in ("lbfgs", "adam"):
         G, iterations, more, history = _run_optax(obj, G0, formulation, margin, max_pole_magnitude, options, method)

@@ -164,3 +164,19 @@ def test_rho_continuation_schedule_and_errors(paper_problem):
         _continuation_rhos(paper_problem, "barrier-newton", (1e-3, 1e-2), default=False)
     with pytest.raises(ValueError, match="barrier-newton"):
         design_compensator(paper_problem, "adam", np.zeros((4, 6)) + 1.0, rho_continuation=True)
+
+
+def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_problem, start):
+    # The trace the optimiser benchmark uses for its time-to-target column: one (time, G) per
+    # iteration, times increasing, the last iterate being the returned gain, and 20 Newton
+    # iterations lower J below J(start) (the same decrease test_default_design_is_feasible_and_improves
+    # checks on the returned design).
+    d = design_compensator(paper_problem, None, start, max_iterations=20, max_inner=30, record_iterates=True)
+    iterates = d.history["iterates"]
+    assert len(iterates) == d.iterations == 20
+    times = np.array([t for t, _ in iterates])
+    assert np.all(np.diff(times) > 0) and times[-1] <= d.wall_time_s
+    np.testing.assert_array_equal(iterates[-1][1], np.asarray(d.G))
+    assert float(ltr_cost(paper_problem, iterates[-1][1])) < float(ltr_cost(paper_problem, start))
+    with pytest.raises(ValueError, match="record_iterates"):
+        design_compensator(paper_problem, "lbfgs", start, record_iterates=True)
