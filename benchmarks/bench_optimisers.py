@@ -216,7 +216,7 @@ def summarise(per_start):
     return rows
 
 
-def write_tables(out, stem, per_start, rows, caption):
+def write_optimiser_tables(out, stem, per_start, rows, caption):
     with open(os.path.join(out, f"{stem}_per_start.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, list(per_start[0]))
         w.writeheader()
@@ -296,7 +296,7 @@ def main():
         per_start = run_methods(problem, starts, methods, scipy_maxiter=scipy_maxiter)
         rows = summarise(per_start)
         plot_costs(os.path.join(out, "bench_optimisers_costs.png"), per_start, [r["method"] for r in rows])
-        write_tables(out, "bench_optimisers", per_start, rows,
+        write_optimiser_tables(out, "bench_optimisers", per_start, rows,
                      f"Compensator optimisers, paper problem obs_indices {obs}, rho 1e-6, margin 0.01, "
                      f"{len(starts)} stabilising starts (the default start and log-normal perturbations of it), "
                      f"CPU, one thread{' (quick budgets)' if q else ''}. " + CAPTION_NOTES)
@@ -316,7 +316,7 @@ def main():
                 r["start"] = 0
             per_start.extend(rows_k)
         rows = summarise(per_start)
-        write_tables(out, "bench_optimisers_random", per_start, rows,
+        write_optimiser_tables(out, "bench_optimisers_random", per_start, rows,
                      f"Compensator optimisers on {args.random} seeded random fast subsystems (paper_mu arm, payload "
                      f"and EI x U(0.5, 2), q2 ~ U(-60, 60) deg; obs_indices {obs}, rho 1e-6, margin 0.01), one "
                      f"stabilising start each (stabilising_start from G = 0; {sum(i['stabilised'] for i in info)} "
