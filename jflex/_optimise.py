@@ -411,6 +411,8 @@ class CompensatorDesign(eqx.Module):
         multipliers: the KKT multipliers of the active constraints.
         cost_check: the independent check of the cost (two solvers, residuals).
         history: per-stage (mu, cost) or per-iteration costs (method dependent).
+        structure: the problem's `CompensatorStructure` (so that the design alone
+            defines the controller, e.g. for `jflex.sweep`).
     """
 
     N: Any
@@ -433,6 +435,7 @@ class CompensatorDesign(eqx.Module):
     multipliers: dict
     cost_check: dict
     history: Any = None
+    structure: Any = eqx.field(static=True, default=None)
 
 
 def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, iterations, t0, tol, notes, history):
@@ -471,7 +474,7 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
         iterations=int(iterations), wall_time_s=time.perf_counter() - t0, converged=bool(converged),
         message="; ".join(parts), method=method, formulation=formulation, stability_margin=float(margin),
         max_pole_magnitude=max_pole_magnitude, rho=float(problem.rho), spectral_abscissa=alpha, max_pole=rad,
-        multipliers=kkt["multipliers"], cost_check=check, history=history,
+        multipliers=kkt["multipliers"], cost_check=check, history=history, structure=problem.structure,
     )
 
 

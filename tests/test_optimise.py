@@ -180,3 +180,14 @@ def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_prob
     assert float(ltr_cost(paper_problem, iterates[-1][1])) < float(ltr_cost(paper_problem, start))
     with pytest.raises(ValueError, match="record_iterates"):
         design_compensator(paper_problem, "lbfgs", start, record_iterates=True)
+
+
+def test_design_result_defines_its_controller(paper_problem, default_design):
+    # `jflex sweep` passes the CompensatorDesign itself to `sweep`: the result must carry its
+    # structure, and the controller built from it must have exactly the design's gain.
+    from jflex._sweep import CompensatorController, as_controller
+
+    c = as_controller(default_design)
+    assert isinstance(c, CompensatorController)
+    assert c.structure.obs_indices == paper_problem.structure.obs_indices == (2, 2)
+    np.testing.assert_array_equal(np.asarray(c.G), np.asarray(default_design.G))
