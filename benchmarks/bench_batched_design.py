@@ -30,11 +30,11 @@ import time
 
 import jax
 import numpy as np
-from bench_optimisers import scipy_reference
+from bench_optimisers import assess, scipy_reference
 from bench_sweep import write_tables
 
 import jflex
-from jflex._compensator import CompensatorStructure, ltr_cost, ltr_problem
+from jflex._compensator import CompensatorStructure, ltr_problem
 from jflex._multimodel import gain_schedule
 from jflex._optimise import stabilising_start
 from jflex._sweep import CompensatorController
@@ -74,8 +74,9 @@ def main(argv=None):
     t = time.perf_counter()
     ref_gains = [scipy_reference(pr, np.asarray(G0), maxiter=args.reference_maxiter)[0] for pr in problems]
     ref_s_per = (time.perf_counter() - t) / len(ref_idx)
-    ref_costs = np.array([float(ltr_cost(pr, G, check=False)) for pr, G in zip(problems, ref_gains)])
-    ref_stat = [float(jflex.kkt_residual(pr, G, margin=0.01)["kkt"]) for pr, G in zip(problems, ref_gains)]
+    assessed = [assess(pr, G) for pr, G in zip(problems, ref_gains)]  # (J, KKT, success, MC test) each
+    ref_costs = np.array([a[0] for a in assessed])
+    ref_stat = [a[1] for a in assessed]
     reach_s, reach_budget = float("nan"), None
     for budget in BUDGET_LADDER:
         t = time.perf_counter()

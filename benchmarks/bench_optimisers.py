@@ -311,10 +311,8 @@ def main():
             print(f"random subsystem {k}: {meta}, stabilised={ok}", flush=True)
             if not ok:
                 continue
-            rows_k = run_methods(problem, np.asarray(G0)[None], subset, scipy_maxiter=scipy_maxiter, label=f"random{k}")
-            for r in rows_k:
-                r["start"] = 0
-            per_start.extend(rows_k)
+            per_start.extend(run_methods(problem, np.asarray(G0)[None], subset, scipy_maxiter=scipy_maxiter,
+                                         label=f"random{k}"))
         rows = summarise(per_start)
         write_optimiser_tables(out, "bench_optimisers_random", per_start, rows,
                      f"Compensator optimisers on {args.random} seeded random fast subsystems (paper_mu arm, payload "

@@ -234,7 +234,7 @@ def _host_loop_init(make_phi, args, G0, mu0, loop_options):
 
 @eqx.filter_jit
 def _host_loop_step(make_phi, args, st, loop_options):
-    # No lax.cond around the body: inside control flow XLA runs it at the slow in-loop speed.
+    # The body runs unconditionally; the Python driver stops on the returned cond.
     _, cond, body = _trust_region_loop(make_phi(*args), **dict(loop_options))
     st = body(st)
     return st, cond(st)
@@ -724,6 +724,8 @@ def design_compensator(
     if not margin >= 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
     rhos = _continuation_rhos(problem, method, rho_continuation, default=G0 is None)
+    if record_iterates and method != "barrier-newton":
+        raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
     notes = []
     if G0 is None:
         G0, ok = stabilising_start(problem, target_abscissa=-max(5 * margin, 0.05))
@@ -741,8 +743,6 @@ def design_compensator(
             raise ValueError(f"G0 has a closed-loop pole of magnitude {np.max(np.abs(ev)):.6g} > {max_pole_magnitude}")
     obj = _Objective(problem, jnp.asarray(G0))
     history = None
-    if record_iterates and method != "barrier-newton":
-        raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
     iterates = []
 
     def record(st):
