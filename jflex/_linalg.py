@@ -147,19 +147,38 @@ def _lyapunov_operator(A, X):
     return A @ X + X @ A.T
 
 
-def _lyap_kron(A, Q):
-    """Solve A X + X A^T + Q = 0 by the Kronecker system, with one refinement step."""
+def _kron_factor(A):
+    """LU factors of the Kronecker form A (x) I + I (x) A of L_A(X) = A X + X A^T (row-major vec)."""
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
-    # Row-major vec: vec(A X + X A^T) = (A (x) I + I (x) A) vec(X).
-    kron = jnp.kron(A, eye) + jnp.kron(eye, A)
-    lu_piv = jax.scipy.linalg.lu_factor(kron)
-    x = jax.scipy.linalg.lu_solve(lu_piv, -Q.reshape(-1))
+    return A, jax.scipy.linalg.lu_factor(jnp.kron(A, eye) + jnp.kron(eye, A))
+
+
+def _kron_solve(factor, Q, *, transpose=False):
+    """X with A X + X A^T + Q = 0 (or A^T X + X A + Q = 0), from `_kron_factor`, one refinement step.
+
+    ``Q`` may carry leading batch axes (..., n, n): all right-hand sides share
+    one factorisation. The transposed equation uses the same factors, since the
+    Kronecker form of A^T is the transpose of that of A.
+    """
+    A, lu_piv = factor
+    n = A.shape[0]
+    batch = Q.shape[:-2]
+    At = A.T if transpose else A
+    trans = 1 if transpose else 0
+    rhs = -Q.reshape(-1, n * n).T
+    x = jax.scipy.linalg.lu_solve(lu_piv, rhs, trans=trans)
     # One step of iterative refinement: the residual is recomputed with the
     # structured operator (O(n^3)), the correction reuses the LU factors.
-    r = -Q.reshape(-1) - _lyapunov_operator(A, x.reshape(n, n)).reshape(-1)
-    x = x + jax.scipy.linalg.lu_solve(lu_piv, r)
-    return x.reshape(n, n)
+    X = x.T.reshape(-1, n, n)
+    r = rhs - _lyapunov_operator(At, X).reshape(-1, n * n).T
+    x = x + jax.scipy.linalg.lu_solve(lu_piv, r, trans=trans)
+    return x.T.reshape(*batch, n, n)
+
+
+def _lyap_kron(A, Q):
+    """Solve A X + X A^T + Q = 0 by the Kronecker system, with one refinement step."""
+    return _kron_solve(_kron_factor(A), Q)
 
 
 def _sign_lyapunov_iteration(A, Q):

@@ -33,7 +33,7 @@ from ._batch import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
 from ._compensator import CompensatorStructure, closed_loop, ltr_cost, ltr_problem
 from ._dynamics import ArmModel, arm_model
 from ._linalg import lqr
-from ._optimise import KKT_TOLERANCE, _barrier_newton_run, _barrier_phi, _feasible, _Objective, _phi
+from ._optimise import KKT_TOLERANCE, _barrier_newton_run, _feasible, _Objective, _phi_model
 from ._params import ArmParams
 from ._sweep import CompensatorController, SweepResult, _scaled_plant, as_controller, check_grid, sweep
 from ._timescale import fast_subsystem, two_time_scale
@@ -163,10 +163,10 @@ def _schedule_kernel(q2, static):
     G0 = start.G
     obj = _Objective(problem, G0)
     ok0 = _feasible(obj, G0, margin, None)
-    phi = _barrier_phi(obj, "margin", margin, None)
+    model = _phi_model(obj, "margin", margin, None)
     mu0 = opts["mu0"] * ltr_cost(problem, jnp.where(ok0, G0, 0.0), check=False)
     st = _barrier_newton_run(
-        phi, G0, jnp.where(ok0, mu0, 1.0), mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
+        model, G0, jnp.where(ok0, mu0, 1.0), mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
         inner_tol=opts["inner_tol"], max_inner=opts["max_inner"], max_iterations=opts["max_iterations"],
         max_stages=opts["max_stages"],
     )
@@ -331,17 +331,28 @@ def _stack(trees):
 def _multi_model_run(objs, G0, margin, temperature, aggregate, opts):
     # A Python loop over the configurations (unrolled), not a vmap: a vmap inside the
     # while_loop body deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see gain_schedule).
-    def phi(G, mu):
-        values = jnp.stack([_phi(obj, G, mu, "margin", margin, None) for obj in objs])
-        if aggregate == "sum":
-            return jnp.sum(values)
+    models = [_phi_model(obj, "margin", margin, None) for obj in objs]
+
+    def model(G, mu):
+        values, grads, hessians = (jnp.stack(x) for x in zip(*(m(G, mu) for m in models)))
+        grads = grads.reshape(len(models), -1)
         finite = jnp.all(jnp.isfinite(values))
-        safe = jnp.where(finite, values, 0.0)
-        return jnp.where(finite, temperature * jax.nn.logsumexp(safe / temperature), jnp.inf)
+        if aggregate == "sum":
+            f, w = jnp.sum(values), jnp.ones(len(models))
+        else:
+            # T log sum exp(phi_i / T): weights softmax(phi / T), Hessian
+            # sum_i w_i H_i + (sum_i w_i g_i g_i^T - g g^T) / T.
+            safe = jnp.where(finite, values, 0.0)
+            f, w = temperature * jax.nn.logsumexp(safe / temperature), jax.nn.softmax(safe / temperature)
+        g = w @ grads
+        H = jnp.einsum("i,ijk->jk", w, hessians)
+        if aggregate != "sum":
+            H = H + (jnp.einsum("i,ij,ik->jk", w, grads, grads) - jnp.outer(g, g)) / temperature
+        return jnp.where(finite, f, jnp.inf), g.reshape(G.shape), H
 
     costs0 = jnp.stack([ltr_cost(obj.problem, G0, check=False) for obj in objs])
     mu0 = opts["mu0"] * jnp.max(costs0)
-    return _barrier_newton_run(phi, G0, mu0, mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
+    return _barrier_newton_run(model, G0, mu0, mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
                                inner_tol=opts["inner_tol"], max_inner=opts["max_inner"],
                                max_iterations=opts["max_iterations"], max_stages=opts["max_stages"])
 

@@ -18,8 +18,10 @@ where X_m solves (A_c + margin I) X + X (A_c + margin I)^T + I = 0 (finite iff
 the margin holds, and -> inf like -log(distance) at the margin) and X_r the
 Lyapunov equation of the Cayley transform of A_c / max_pole_magnitude (finite
 iff all poles lie inside that disc), is minimised for a decreasing sequence of
-mu by a trust-region Newton method with the exact Hessian (jax.hessian through
-`solve_lyapunov`), in coordinates relative to the gains of each stage (the gains
+mu by a trust-region Newton method with the exact Hessian (the closed forms of
+`jflex._ltr_derivatives`, one Kronecker factorisation per Lyapunov operator,
+checked against jax.hessian through `solve_lyapunov` in the tests), in
+coordinates relative to the gains of each stage (the gains
 reach 1e4 to 1e7 at rho = 1e-6). Every trial point that violates the margin is
 rejected. The loop's body is one jitted function driven from Python (see
 `_trust_region_loop`); `_barrier_newton_run` runs the same body in a
@@ -53,6 +55,7 @@ from ._compensator import (
     moerder_calise_gain,
 )
 from ._linalg import solve_lyapunov
+from ._ltr_derivatives import cost_derivatives, log_trace_derivatives
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -111,6 +114,42 @@ class _Objective(eqx.Module):
     G_safe: Array
 
 
+def _autodiff_model(phi):
+    """model(G, mu) -> (phi, grad phi, Hessian (k, k)) by ``jax.value_and_grad`` and ``jax.hessian``."""
+    vg = jax.value_and_grad(phi)
+    hess = jax.hessian(phi)
+
+    def model(G, mu):
+        f, g = vg(G, mu)
+        return f, g, hess(G, mu).reshape(G.size, G.size)
+
+    return model
+
+
+def _phi_model(obj, formulation, margin, max_pole_magnitude):
+    """model(G, mu) -> (phi, grad, Hessian) of `_phi`, the same function (inf where infeasible).
+
+    Without the pole-magnitude barrier the derivatives are the closed forms of
+    `jflex._ltr_derivatives` (two Kronecker factorisations per point); with it,
+    ``jax.hessian`` through `solve_lyapunov`.
+    """
+    if max_pole_magnitude is not None:
+        return _autodiff_model(lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude))
+
+    def model(G, mu):
+        ok = _feasible(obj, G, margin, None)
+        Gs = jnp.where(ok, G, obj.G_safe)
+        if formulation == "shifted":
+            f, g, H = cost_derivatives(obj.problem, Gs, shift=margin)
+        else:
+            J, gJ, HJ = cost_derivatives(obj.problem, Gs)
+            b, gb, Hb = log_trace_derivatives(obj.problem, Gs, shift=margin)
+            f, g, H = J + mu * b, gJ + mu * gb, HJ + mu * Hb
+        return jnp.where(ok & jnp.isfinite(f) & (f > 0), f, jnp.inf), g, H
+
+    return model
+
+
 # --------------------------------------------------------------------------- trust-region Newton
 
 
@@ -141,6 +180,8 @@ def _trust_region_step(g, H, radius):
 class _TRState(eqx.Module):
     G: Array
     f: Array
+    g: Array
+    H: Array
     mu: Array
     radius: Array
     scale: Array
@@ -151,8 +192,13 @@ class _TRState(eqx.Module):
     stalled: Array
 
 
-def _trust_region_loop(phi, *, mu_factor, mu_final, inner_tol, max_inner, max_iterations, max_stages):
+def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_iterations, max_stages):
     """(init, cond, body) of the interior-point / trust-region Newton loop on phi(G, mu).
+
+    ``model(G, mu)`` returns (phi, grad phi, Hessian of phi as a (k, k) matrix),
+    phi = inf at infeasible G. The state carries them at the current iterate:
+    each iteration evaluates the model once, at the trial point, and again only
+    when mu changes.
 
     `_barrier_newton_run` runs them in a `lax.while_loop` (jit-, vmap- and
     `lax.map`-compatible); `_barrier_newton_host` drives the same body from
@@ -160,16 +206,15 @@ def _trust_region_loop(phi, *, mu_factor, mu_final, inner_tol, max_inner, max_it
     whole default design of the paper problem (2, 2), 1507 iterations: 9.0 s
     host-driven against 11.5 s in a compiled while loop).
     """
-    vg = jax.value_and_grad(phi)
-    hess = jax.hessian(phi)
 
     def rescale(G):
         a = jnp.abs(G)
         return a + 1e-3 * jnp.max(a) + 1e-12
 
     def init(G0, mu0):
+        f, g, H = model(G0, mu0)
         return _TRState(
-            G=G0, f=phi(G0, mu0), mu=jnp.asarray(mu0), radius=jnp.asarray(1.0), scale=rescale(G0),
+            G=G0, f=f, g=g, H=H, mu=jnp.asarray(mu0), radius=jnp.asarray(1.0), scale=rescale(G0),
             stage_iter=jnp.asarray(0), iterations=jnp.asarray(0), stage=jnp.asarray(0),
             stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False),
         )
@@ -179,33 +224,41 @@ def _trust_region_loop(phi, *, mu_factor, mu_final, inner_tol, max_inner, max_it
         return ~done
 
     def body(st):
-        n = st.G.size
-        f, g = vg(st.G, st.mu)
-        H = hess(st.G, st.mu).reshape(n, n)
+        f = st.f
         s = st.scale.ravel()
-        gx = g.ravel() * s
-        Hx = H * jnp.outer(s, s)
+        gx = st.g.ravel() * s
+        Hx = st.H * jnp.outer(s, s)
         rs = jnp.linalg.norm(gx) / jnp.abs(f)
         p = _trust_region_step(gx, Hx, st.radius)
         G_new = st.G + (p * s).reshape(st.G.shape)
-        f_new = phi(G_new, st.mu)
+        f_new, g_new, H_new = model(G_new, st.mu)
         pred = -(gx @ p + 0.5 * p @ Hx @ p)
         ratio = jnp.where(jnp.isfinite(f_new) & (pred > 0), (f - f_new) / pred, -1.0)
-        accept = (ratio > 1e-4) & (f_new < f)
+        # Next to a stationary point the predicted decrease falls below the rounding
+        # of phi and the ratio is noise: the Newton step is then taken if phi does
+        # not rise by more than its rounding (else the region would collapse there).
+        noise = 100 * jnp.finfo(f.dtype).eps * jnp.abs(f)
+        in_noise = jnp.isfinite(f_new) & (pred >= 0) & (pred <= noise) & (f_new <= f + noise)
+        ratio = jnp.where(in_noise, 1.0, ratio)
+        accept = (ratio > 1e-4) & ((f_new < f) | in_noise)
         pn = jnp.linalg.norm(p)
         radius = jnp.where(ratio < 0.25, 0.25 * jnp.minimum(pn, st.radius),
                            jnp.where((ratio > 0.75) & (pn > 0.99 * st.radius), jnp.minimum(2 * st.radius, 10.0), st.radius))
         G = jnp.where(accept, G_new, st.G)
-        f_cur = jnp.where(accept, f_new, f)
+        current = jax.tree_util.tree_map(lambda new, old: jnp.where(accept, new, old), (f_new, g_new, H_new),
+                                         (f, st.g, st.H))
         stalled = radius < 1e-13
         stage_done = (rs <= inner_tol) | (st.stage_iter + 1 >= max_inner) | stalled
-        last_stage = st.mu * mu_factor < mu_final * jnp.abs(f_cur)
+        last_stage = st.mu * mu_factor < mu_final * jnp.abs(current[0])
         next_mu = jnp.where(stage_done, st.mu * mu_factor, st.mu)
         # A stalled stage ends the run: the barrier point is then within rounding of the margin.
         next_stage = jnp.where(stage_done, jnp.where(last_stage | stalled, max_stages, st.stage + 1), st.stage)
+        f_cur, g_cur, H_cur = jax.lax.cond(stage_done & ~last_stage, lambda: model(G, next_mu), lambda: current)
         return _TRState(
             G=G,
-            f=jnp.where(stage_done & ~last_stage, phi(G, next_mu), f_cur),
+            f=f_cur,
+            g=g_cur,
+            H=H_cur,
             mu=jnp.where(last_stage, st.mu, next_mu),
             radius=jnp.where(stage_done, jnp.maximum(radius, 1.0), radius),
             scale=jnp.where(stage_done, rescale(G), st.scale),
@@ -219,38 +272,39 @@ def _trust_region_loop(phi, *, mu_factor, mu_final, inner_tol, max_inner, max_it
     return init, cond, body
 
 
-def _barrier_newton_run(phi, G0, mu0, **loop_options):
+def _barrier_newton_run(model, G0, mu0, **loop_options):
     """Interior-point / trust-region Newton loop in a `lax.while_loop` (jit- and vmap-compatible)."""
-    init, cond, body = _trust_region_loop(phi, **loop_options)
+    init, cond, body = _trust_region_loop(model, **loop_options)
     return jax.lax.while_loop(cond, body, init(G0, mu0))
 
 
 @eqx.filter_jit
-def _host_loop_init(make_phi, args, G0, mu0, loop_options):
-    init, cond, _ = _trust_region_loop(make_phi(*args), **dict(loop_options))
+def _host_loop_init(make_model, args, G0, mu0, loop_options):
+    init, cond, _ = _trust_region_loop(make_model(*args), **dict(loop_options))
     st = init(G0, mu0)
     return st, cond(st)
 
 
 @eqx.filter_jit
-def _host_loop_step(make_phi, args, st, loop_options):
+def _host_loop_step(make_model, args, st, loop_options):
     # The body runs unconditionally; the Python driver stops on the returned cond.
-    _, cond, body = _trust_region_loop(make_phi(*args), **dict(loop_options))
+    _, cond, body = _trust_region_loop(make_model(*args), **dict(loop_options))
     st = body(st)
     return st, cond(st)
 
 
-def _barrier_newton_host(make_phi, args, G0, mu0, loop_options, on_step=None):
+def _barrier_newton_host(make_model, args, G0, mu0, loop_options, on_step=None):
     """The loop of `_barrier_newton_run` driven from Python, one jitted iteration per call.
 
-    ``make_phi(*args)`` returns phi(G, mu); ``args`` is a pytree (arrays traced,
-    so a new problem of the same shapes does not recompile); ``loop_options`` a
-    tuple of (name, value) pairs, ``max_iterations`` may be an array;
-    ``on_step(state)``, if given, is called after every iteration.
+    ``make_model(*args)`` returns model(G, mu) (see `_trust_region_loop`);
+    ``args`` is a pytree (arrays traced, so a new problem of the same shapes
+    does not recompile); ``loop_options`` a tuple of (name, value) pairs,
+    ``max_iterations`` may be an array; ``on_step(state)``, if given, is called
+    after every iteration.
     """
-    st, go = _host_loop_init(make_phi, args, G0, mu0, loop_options)
+    st, go = _host_loop_init(make_model, args, G0, mu0, loop_options)
     while bool(go):
-        st, go = _host_loop_step(make_phi, args, st, loop_options)
+        st, go = _host_loop_step(make_model, args, st, loop_options)
         if on_step is not None:
             on_step(st)
     return st
@@ -297,24 +351,22 @@ def stabilising_start(
     return G, alpha < target_abscissa
 
 
-def _stabilise_phi(problem, c):
-    """log trace X_c, (A_c(G) - c I) X + X (.)^T + I = 0: finite iff alpha(A_c) < c (the mu argument is unused)."""
-    n = problem.A_aug.shape[0]
-    eye = jnp.eye(n)
+def _stabilise_model(problem, c):
+    """model of log trace X_c, (A_c(G) - c I) X + X (.)^T + I = 0: finite iff alpha(A_c) < c (mu unused)."""
 
-    def h(G, _mu):
-        Ac = closed_loop(problem, G) - c * eye
-        ok = jnp.max(jnp.real(_eigvals(Ac))) < 0
-        X = solve_lyapunov(jnp.where(ok, Ac, -eye), eye, check=False)
-        return jnp.where(ok, jnp.log(jnp.trace(X)), jnp.inf)
+    def model(G, _mu):
+        ok = jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))) < c
+        # At an infeasible trial point the derivatives are never used (its value is inf: rejected).
+        b, g, H = log_trace_derivatives(problem, G, shift=-c)
+        return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
 
-    return h
+    return model
 
 
 def _stabilise_stage(problem, G, c, inner):
     options = (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
                ("mu_factor", 1.0), ("mu_final", 0.0))
-    st = _barrier_newton_host(_stabilise_phi, (problem, c), G, jnp.asarray(0.0), options)
+    st = _barrier_newton_host(_stabilise_model, (problem, c), G, jnp.asarray(0.0), options)
     return st.G
 
 
@@ -492,17 +544,13 @@ def _barrier_options(options):
     return {**_BARRIER_DEFAULTS, **options}
 
 
-def _barrier_phi(obj, formulation, margin, max_pole_magnitude):
-    return lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude)
-
-
 def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options, on_step=None):
     opts = _barrier_options(options)
     mu0 = opts["mu0"] * ltr_cost(obj.problem, G0, check=False)
     loop_options = tuple(sorted((k, v) for k, v in opts.items() if k not in ("mu0", "max_iterations")))
     # max_iterations traced: a new budget does not recompile.
     loop_options += (("max_iterations", jnp.asarray(opts["max_iterations"])),)
-    st = _barrier_newton_host(_barrier_phi, (obj, formulation, margin, max_pole_magnitude), G0, mu0, loop_options,
+    st = _barrier_newton_host(_phi_model, (obj, formulation, margin, max_pole_magnitude), G0, mu0, loop_options,
                               on_step)
     notes = []
     if bool(st.stalled):
