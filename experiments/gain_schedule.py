@@ -7,8 +7,10 @@
 2. `gain_schedule` over n values of q2 in [-90, 90] deg warm-started from it: gains
    against q2 (gain_schedule.png), the q2 where an element did not converge listed;
 3. `multi_model_design` over q2 in {-60, -30, 0, 30, 60} deg (sum of the LTR costs),
-   checked on 361 values of q2; the sweep plot compares it with the single-point
-   design (multi_model_sweep.png).
+   from its own stabilising start (the q2 = 0 design does not meet the margin at
+   +-30 deg and beyond), checked on 361 values of q2; the sweep plot compares it
+   with the single-point design (multi_model_sweep.png), and multi_model.txt lists
+   the cost of both designs at each design configuration.
 """
 
 import argparse
@@ -43,9 +45,11 @@ def main(argv=None):
     lines = schedule.messages()
     lines.append(f"not converged at q2 (deg): {np.round(np.degrees(schedule.not_converged_q2()), 1).tolist()}")
 
-    multi = multi_model_design(params, np.deg2rad([-60.0, -30.0, 0.0, 30.0, 60.0]), start,
-                               max_iterations=args.iterations)
-    lines.append(f"multi-model: costs {np.round(multi.costs, 3).tolist()}, converged {multi.converged}, "
+    design_q2 = np.deg2rad([-60.0, -30.0, 0.0, 30.0, 60.0])
+    multi = multi_model_design(params, design_q2, None, structure=start.structure, max_iterations=args.iterations)
+    lines.append(f"multi-model over q2 = {np.round(np.degrees(design_q2), 1).tolist()} deg: costs "
+                 f"{np.round(multi.costs, 3).tolist()}, {multi.iterations} iterations, converged {multi.converged}, "
+                 f"stationarity {multi.stationarity:.2e}, {multi.wall_time_s:.1f} s, "
                  f"stable on the 361-point grid: {multi.stable_on_check_grid}")
     grid = q2_grid_with_zero(361)
     single = sweep(params, grid, start)

@@ -33,7 +33,7 @@ from ._batch import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
 from ._compensator import CompensatorStructure, closed_loop, ltr_cost, ltr_problem
 from ._dynamics import ArmModel, arm_model
 from ._linalg import lqr
-from ._optimise import KKT_TOLERANCE, _barrier_newton_run, _feasible, _Objective, _phi_model
+from ._optimise import KKT_TOLERANCE, _barrier_newton_run, _feasible, _Objective, _phi_model, stabilising_start
 from ._params import ArmParams
 from ._sweep import CompensatorController, SweepResult, _scaled_plant, as_controller, check_grid, sweep
 from ._timescale import fast_subsystem, two_time_scale
@@ -327,10 +327,12 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
-@eqx.filter_jit
-def _multi_model_run(objs, G0, margin, temperature, aggregate, opts):
-    # A Python loop over the configurations (unrolled), not a vmap: a vmap inside the
-    # while_loop body deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see gain_schedule).
+def _multi_model(objs, margin, temperature, aggregate):
+    """model(G, mu) -> (value, gradient, Hessian) of the sum or T log sum exp(phi_i / T) of the phi_i of `_phi`.
+
+    A Python loop over the configurations (unrolled), not a vmap: a vmap inside the
+    while_loop body deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see gain_schedule).
+    """
     models = [_phi_model(obj, "margin", margin, None) for obj in objs]
 
     def model(G, mu):
@@ -350,6 +352,12 @@ def _multi_model_run(objs, G0, margin, temperature, aggregate, opts):
             H = H + (jnp.einsum("i,ij,ik->jk", w, grads, grads) - jnp.outer(g, g)) / temperature
         return jnp.where(finite, f, jnp.inf), g.reshape(G.shape), H
 
+    return model
+
+
+@eqx.filter_jit
+def _multi_model_run(objs, G0, margin, temperature, aggregate, opts):
+    model = _multi_model(objs, margin, temperature, aggregate)
     costs0 = jnp.stack([ltr_cost(obj.problem, G0, check=False) for obj in objs])
     mu0 = opts["mu0"] * jnp.max(costs0)
     return _barrier_newton_run(model, G0, mu0, mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
@@ -384,7 +392,9 @@ def multi_model_design(
         params: the nominal arm (`ArmParams`); the design's time scale is its mu at q2 = 0.
         q2_values: 1-D array of the design configurations' q2.
         start: a gain stabilising every configuration with the margin (e.g. the q2 = 0
-            design), as a design result, a `CompensatorController`, or G with ``structure``.
+            design), as a design result, a `CompensatorController`, or G with ``structure``;
+            None: `jflex.stabilising_start` for all the configurations at once, from G = 0,
+            with ``structure`` (default (1, 3)).
         payload_masses: optional 1-D array, same length as q2_values (pairs), kg.
         aggregate: "sum" or "smoothmax".
         temperature: relative temperature of the smooth max.
@@ -410,22 +420,32 @@ def multi_model_design(
                else check_grid("payload_masses", payload_masses, nonnegative=True))
     if payload.shape != q2.shape:
         raise ValueError(f"payload_masses must pair with q2_values: lengths {payload.size} and {q2.size}")
-    start = as_controller(start, structure)
-    if not isinstance(start, CompensatorController):
-        raise ValueError("multi_model_design needs a compensator start (G and its structure)")
+    if start is not None:
+        start = as_controller(start, structure)
+        if not isinstance(start, CompensatorController):
+            raise ValueError("multi_model_design needs a compensator start (G and its structure) or None")
+        structure = start.structure
+    structure = structure or CompensatorStructure((1, 3))
     mu_design = two_time_scale(params, 0.0).mu
     problems = []
     for qi, pi in zip(q2, payload):
         plant = _scaled_plant(params, mu_design, jnp.asarray(qi), jnp.asarray(pi), jnp.asarray(1.0))
-        start.check_plant(plant)
-        problem, _ = _problem_at(plant, start.structure.obs_indices, rho)
+        if start is not None:
+            start.check_plant(plant)
+        problems.append(_problem_at(plant, structure.obs_indices, rho)[0])
+    if start is None:
+        G0, ok = stabilising_start(problems, target_abscissa=-max(5 * margin, 0.05))
+        if not ok:
+            raise RuntimeError("stabilising_start found no gain that meets the margin at every design configuration")
+        start = CompensatorController(G0, structure)
+    for problem, qi, pi in zip(problems, q2, payload):
         alpha = float(np.max(np.linalg.eigvals(np.asarray(closed_loop(problem, start.G))).real))
         if not alpha < -margin:
             raise ValueError(
                 f"the start does not meet the margin {margin} at q2 = {qi:.4g}, payload {pi:.4g} "
-                f"(spectral abscissa {alpha:.4g}): give a start that stabilises every design configuration"
+                f"(spectral abscissa {alpha:.4g}): give a start that stabilises every design configuration, "
+                "or start=None"
             )
-        problems.append(problem)
     objs = [_Objective(p, start.G) for p in problems]
     costs0 = np.array([float(ltr_cost(p, start.G, check=False)) for p in problems])
     T = temperature * float(np.max(costs0))

@@ -36,7 +36,7 @@ point), are there for comparison and as cross-checks.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import equinox as eqx
 import jax
@@ -314,7 +314,7 @@ def _barrier_newton_host(make_model, args, G0, mu0, loop_options, on_step=None):
 
 
 def stabilising_start(
-    problem: LTRProblem,
+    problem: LTRProblem | Sequence[LTRProblem],
     G0: Float[ArrayLike, "p q"] | None = None,
     *,
     target_abscissa: float = -0.05,
@@ -328,45 +328,62 @@ def stabilising_start(
     alpha(A_c) < c and growing without bound as alpha -> c, is decreased by a
     few trust-region Newton steps; then c is moved down towards the new
     abscissa. G = 0 (the default start) has alpha = 0: the plant modes are
-    undamped and P0 is nilpotent.
+    undamped and P0 is nilpotent. Given several problems (one compensator for
+    several configurations, as `jflex.multi_model_design` needs), the function
+    is the sum of theirs and alpha the largest of their abscissae.
 
     Arguments:
-        problem: the `LTRProblem`.
+        problem: the `LTRProblem`, or a sequence of them with the same structure.
         G0: starting gain (default zeros).
-        target_abscissa: stop when alpha(A_c) < this value.
+        target_abscissa: stop when alpha(A_c) < this value (for every problem).
         max_stages: number of shift updates at most.
         inner: trust-region steps per shift.
 
     Returns:
         (G, success).
     """
-    G = jnp.zeros(problem.n_gains) if G0 is None else _check_gain(problem, G0)
+    problems = (problem,) if isinstance(problem, LTRProblem) else tuple(problem)
+    if not problems or not all(isinstance(p, LTRProblem) for p in problems):
+        raise ValueError("stabilising_start needs an LTRProblem or a non-empty sequence of them")
+    kinds = {(p.structure.obs_indices, p.A_aug.shape) for p in problems}
+    if len(kinds) != 1:
+        raise ValueError("stabilising_start: the problems must have the same structure and plant size, got "
+                         f"(obs_indices, augmented shape) {sorted(kinds)}")
+    G = jnp.zeros(problems[0].n_gains) if G0 is None else _check_gain(problems[0], G0)
+
+    def abscissa(G):
+        return max(float(jnp.max(jnp.real(_eigvals(closed_loop(p, G))))) for p in problems)
+
     for _ in range(max_stages):
-        alpha = float(jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))))
+        alpha = abscissa(G)
         if alpha < target_abscissa:
             return G, True
         c = alpha + max(0.1 * abs(alpha), 0.05)
-        G = _stabilise_stage(problem, G, jnp.asarray(c), inner)
-    alpha = float(jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))))
-    return G, alpha < target_abscissa
+        G = _stabilise_stage(problems, G, jnp.asarray(c), inner)
+    return G, abscissa(G) < target_abscissa
 
 
-def _stabilise_model(problem, c):
-    """model of log trace X_c, (A_c(G) - c I) X + X (.)^T + I = 0: finite iff alpha(A_c) < c (mu unused)."""
+def _stabilise_model(problems, c):
+    """model of sum_i log trace X_c,i, (A_c,i(G) - c I) X + X (.)^T + I = 0: finite iff every alpha_i < c (mu unused)."""
 
-    def model(G, _mu):
+    def one(problem, G):
         ok = jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))) < c
         # At an infeasible trial point the derivatives are never used (its value is inf: rejected).
         b, g, H = log_trace_derivatives(problem, G, shift=-c)
         return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
 
+    def model(G, _mu):
+        # A Python sum, not a vmap: see `jflex._multimodel` (batched LAPACK deadlock on CPU).
+        parts = [one(p, G) for p in problems]
+        return tuple(sum(x[i] for x in parts) for i in range(3))
+
     return model
 
 
-def _stabilise_stage(problem, G, c, inner):
+def _stabilise_stage(problems, G, c, inner):
     options = (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
                ("mu_factor", 1.0), ("mu_final", 0.0))
-    st = _barrier_newton_host(_stabilise_model, (problem, c), G, jnp.asarray(0.0), options)
+    st = _barrier_newton_host(_stabilise_model, (problems, c), G, jnp.asarray(0.0), options)
     return st.G
 
 

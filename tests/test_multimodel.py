@@ -1,5 +1,6 @@
 """Gain-scheduled (batched) and multi-model compensator design (jflex._multimodel)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -8,8 +9,9 @@ from test_sweep import stabilising_compensator  # the same cached start as tests
 
 import jflex
 from jflex._compensator import CompensatorStructure, ltr_problem
-from jflex._multimodel import gain_schedule, multi_model_design
-from jflex._optimise import design_compensator
+from jflex._compensator import ltr_cost
+from jflex._multimodel import _multi_model, gain_schedule, multi_model_design
+from jflex._optimise import _autodiff_model, _Objective, _phi, design_compensator
 from jflex._sweep import CompensatorController
 
 # q2 = 180 deg: the start (stable at q2 = 0) is unstable there, so that element must be flagged, not optimised.
@@ -83,6 +85,49 @@ def test_multi_model_costs_and_check(multi, paper_mu_params, start):
     # The claim about the fine grid is the fine grid's verdict.
     assert multi.stable_on_check_grid == bool(np.all(multi.check.stable))
     assert multi.check.stable[np.argmin(np.abs(multi.check.q2))]
+
+
+@pytest.mark.parametrize("aggregate", ["sum", "smoothmax"])
+def test_multi_model_derivatives_are_those_of_the_aggregate(paper_mu_params, start, aggregate):
+    # The optimiser's closed-form model of the aggregate (sum, or T log sum exp(phi_i / T)) equals
+    # jax.value_and_grad / jax.hessian of that aggregate of the per-configuration barrier functions.
+    objs = []
+    for q in (0.0, np.deg2rad(20.0)):
+        plant = jflex.fast_subsystem(paper_mu_params, float(q))
+        pr = ltr_problem(plant.A, plant.B, plant.C, jflex.full_state_design(plant).K, (1, 3), 1e-6)
+        objs.append(_Objective(pr, start.G))
+    costs = [float(ltr_cost(o.problem, start.G, check=False)) for o in objs]
+    mu, T = 1e-2 * max(costs), 0.5 * abs(costs[0] - costs[1])  # both softmax weights well inside (0, 1)
+
+    def phi(G, mu):
+        v = jnp.stack([_phi(o, G, mu, "margin", 0.01, None) for o in objs])
+        return jnp.sum(v) if aggregate == "sum" else T * jax.nn.logsumexp(v / T)
+
+    closed = jax.jit(_multi_model(objs, 0.01, T, aggregate))(start.G, mu)
+    auto = jax.jit(_autodiff_model(phi))(start.G, mu)
+    for a, b in zip(closed, auto):
+        assert float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b))) < 1e-10
+
+
+WIDE_Q2 = np.deg2rad([0.0, 120.0])
+
+
+@pytest.fixture(scope="session")
+def wide_multi(paper_mu_params):
+    return multi_model_design(paper_mu_params, WIDE_Q2, None, max_iterations=ITERATIONS,
+                              check_grid_q2=np.deg2rad(np.arange(-180.0, 181.0, 10.0)))
+
+
+def test_multi_model_from_its_own_stabilising_start(wide_multi, paper_mu_params, start):
+    # The test's q2 = 0 start loses the margin beyond about 100 deg (abscissa +0.82 at 120 deg), so it
+    # cannot start a design that includes q2 = 120 deg ...
+    with pytest.raises(ValueError, match="does not meet the margin"):
+        multi_model_design(paper_mu_params, WIDE_Q2, start)
+    # ... start=None finds one gain that meets it at both configurations at once, and every barrier
+    # iterate keeps it there.
+    assert wide_multi.structure.obs_indices == (1, 3)
+    assert np.all(wide_multi.spectral_abscissae < -0.01)
+    assert np.all(np.isfinite(wide_multi.costs))
 
 
 def test_bad_input(paper_mu_params, paper_mu_model, start):

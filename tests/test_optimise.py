@@ -191,3 +191,14 @@ def test_design_result_defines_its_controller(paper_problem, default_design):
     assert isinstance(c, CompensatorController)
     assert c.structure.obs_indices == paper_problem.structure.obs_indices == (2, 2)
     np.testing.assert_array_equal(np.asarray(c.G), np.asarray(default_design.G))
+
+
+def test_stabilising_start_for_several_problems_rejects_mixed_structures(paper_problem):
+    from jflex._compensator import ltr_problem
+    from jflex._optimise import stabilising_start
+
+    other = ltr_problem(paper_problem.A, paper_problem.B, paper_problem.C, paper_problem.K_full, (1, 3), 1e-6)
+    with pytest.raises(ValueError, match="same structure"):
+        stabilising_start([paper_problem, other])
+    with pytest.raises(ValueError, match="non-empty"):
+        stabilising_start([])
