@@ -23,8 +23,8 @@ mu by a trust-region Newton method with the exact Hessian (the closed forms of
 checked against jax.hessian through `solve_lyapunov` in the tests), in
 coordinates relative to the gains of each stage (the gains
 reach 1e4 to 1e7 at rho = 1e-6). Every trial point that violates the margin is
-rejected. The loop's body is one jitted function driven from Python (see
-`_trust_region_loop`); `_barrier_newton_run` runs the same body in a
+rejected. The loop is driven from Python in compiled chunks of iterations
+(see `_trust_region_loop`); `_barrier_newton_run` runs the same body in a
 `lax.while_loop` for callers that need it inside a compiled batch (the gain
 schedule and the multi-model design of `jflex._multimodel`).
 
@@ -202,9 +202,9 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
 
     `_barrier_newton_run` runs them in a `lax.while_loop` (jit-, vmap- and
     `lax.map`-compatible); `_barrier_newton_host` drives the same body from
-    Python, one jitted iteration per call (measured on CPU, jax 0.10.2, the
-    whole default design of the paper problem (2, 2), 1507 iterations: 9.0 s
-    host-driven against 11.5 s in a compiled while loop).
+    Python, `HOST_LOOP_CHUNK` iterations per compiled call (measured on CPU,
+    jax 0.10.2, 300 iterations on the paper problem (2, 2): 0.43 s in one
+    while loop, 0.49 s in chunks of 32, 0.78 s at one iteration per call).
     """
 
     def rescale(G):
@@ -278,6 +278,10 @@ def _barrier_newton_run(model, G0, mu0, **loop_options):
     return jax.lax.while_loop(cond, body, init(G0, mu0))
 
 
+#: Iterations per compiled call of the host-driven loop.
+HOST_LOOP_CHUNK = 32
+
+
 @eqx.filter_jit
 def _host_loop_init(make_model, args, G0, mu0, loop_options):
     init, cond, _ = _trust_region_loop(make_model(*args), **dict(loop_options))
@@ -286,27 +290,34 @@ def _host_loop_init(make_model, args, G0, mu0, loop_options):
 
 
 @eqx.filter_jit
-def _host_loop_step(make_model, args, st, loop_options):
-    # The body runs unconditionally; the Python driver stops on the returned cond.
+def _host_loop_chunk(make_model, args, st, loop_options, chunk):
+    """Up to ``chunk`` iterations in one compiled call; returns (state, cond, iterates, which ran)."""
     _, cond, body = _trust_region_loop(make_model(*args), **dict(loop_options))
-    st = body(st)
-    return st, cond(st)
+
+    def step(st, _):
+        go = cond(st)
+        st = jax.lax.cond(go, body, lambda s: s, st)
+        return st, (st.G, go)
+
+    st, (Gs, ran) = jax.lax.scan(step, st, None, length=chunk)
+    return st, cond(st), Gs, ran
 
 
-def _barrier_newton_host(make_model, args, G0, mu0, loop_options, on_step=None):
-    """The loop of `_barrier_newton_run` driven from Python, one jitted iteration per call.
+def _barrier_newton_host(make_model, args, G0, mu0, loop_options, on_chunk=None):
+    """The loop of `_barrier_newton_run` driven from Python, `HOST_LOOP_CHUNK` iterations per compiled call.
 
     ``make_model(*args)`` returns model(G, mu) (see `_trust_region_loop`);
     ``args`` is a pytree (arrays traced, so a new problem of the same shapes
     does not recompile); ``loop_options`` a tuple of (name, value) pairs,
-    ``max_iterations`` may be an array; ``on_step(state)``, if given, is called
-    after every iteration.
+    ``max_iterations`` may be an array; ``on_chunk(iterates, ran)``, if given,
+    is called after every call with the chunk's iterates (chunk, p, q) and a
+    mask of the iterations that ran.
     """
     st, go = _host_loop_init(make_model, args, G0, mu0, loop_options)
     while bool(go):
-        st, go = _host_loop_step(make_model, args, st, loop_options)
-        if on_step is not None:
-            on_step(st)
+        st, go, Gs, ran = _host_loop_chunk(make_model, args, st, loop_options, HOST_LOOP_CHUNK)
+        if on_chunk is not None:
+            on_chunk(Gs, ran)
     return st
 
 
@@ -561,14 +572,14 @@ def _barrier_options(options):
     return {**_BARRIER_DEFAULTS, **options}
 
 
-def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options, on_step=None):
+def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options, on_chunk=None):
     opts = _barrier_options(options)
     mu0 = opts["mu0"] * ltr_cost(obj.problem, G0, check=False)
     loop_options = tuple(sorted((k, v) for k, v in opts.items() if k not in ("mu0", "max_iterations")))
     # max_iterations traced: a new budget does not recompile.
     loop_options += (("max_iterations", jnp.asarray(opts["max_iterations"])),)
     st = _barrier_newton_host(_phi_model, (obj, formulation, margin, max_pole_magnitude), G0, mu0, loop_options,
-                              on_step)
+                              on_chunk)
     notes = []
     if bool(st.stalled):
         notes.append(f"stopped: trust region collapsed at barrier weight mu = {float(st.mu):.2e} "
@@ -770,7 +781,8 @@ def design_compensator(
         record_iterates: barrier-newton only: keep every iterate, as
             ``history["iterates"]``, a list of (seconds since the call began, G)
             (for time-to-target benchmarks; the costs are not evaluated during
-            the run).
+            the run). The loop runs `HOST_LOOP_CHUNK` iterations per compiled
+            call; each iterate gets its share of its chunk's wall time.
         options: method options (mu0, mu_factor, mu_final, inner_tol,
             max_inner, max_iterations for the interior point; steps_per_stage,
             learning_rate for optax; max_iterations for Moerder-Calise).
@@ -810,10 +822,18 @@ def design_compensator(
     history = None
     iterates = []
 
-    def record(st):
-        iterates.append((time.perf_counter() - t0, np.asarray(st.G)))
+    last = [0.0]
 
-    on_step = record if record_iterates else None
+    def record(Gs, ran):
+        # A chunk's iterations run in one compiled call: the time since the last
+        # chunk (set-up in between included) is spread evenly over them.
+        now = time.perf_counter() - t0
+        Gs = np.asarray(Gs)[np.asarray(ran)]
+        for k, G in enumerate(Gs):
+            iterates.append((last[0] + (now - last[0]) * (k + 1) / len(Gs), G))
+        last[0] = now
+
+    on_chunk = record if record_iterates else None
     if method == "barrier-newton":
         stages, iterations = [], 0
         for rho in rhos:
@@ -822,14 +842,14 @@ def design_compensator(
             stage_options = {**options, "max_iterations": min(options.get("max_iterations", 10**9),
                                                                CONTINUATION_STAGE_ITERATIONS)}
             G0, its, _, _ = _run_barrier_newton(_Objective(stage_problem, jnp.asarray(G0)), G0, formulation, margin,
-                                                max_pole_magnitude, stage_options, on_step)
+                                                max_pole_magnitude, stage_options, on_chunk)
             iterations += its
             stages.append(dict(rho=float(rho), cost=float(ltr_cost(stage_problem, G0, check=False)), iterations=its))
         if rhos:
             notes.append("rho continuation " + ", ".join(f"{s['rho']:g} (J {s['cost']:.4g})" for s in stages))
             obj = _Objective(problem, jnp.asarray(G0))
         G, its, more, history = _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options,
-                                                    on_step)
+                                                    on_chunk)
         iterations += its
         history = dict(history, continuation=stages)
         if record_iterates:
