@@ -14,7 +14,7 @@ and is optimised from the same warm start (the stabilising start at q2 = 0):
 Reported: designs per second for the fixed budget, the costs each reaches, how
 many elements converged (relative stationarity <= 1e-6), and the time jflex
 needs until every timed element is at or below the reference's final cost
-(the smallest budget of a ladder 1, 2, 3, 5, 10, 20, 30, 50, 100, 200 iterations that gets
+(the smallest budget of a ladder 1, 2, 3, 5, ..., 200, 500, 1000 iterations that gets
 there, each budget a separate timed call). Compile time apart.
 
     python benchmarks/bench_batched_design.py [--n 64] [--reference-n 8] [--iterations 30]
@@ -39,7 +39,7 @@ from jflex._multimodel import gain_schedule
 from jflex._optimise import stabilising_start
 from jflex._sweep import CompensatorController
 
-BUDGET_LADDER = (1, 2, 3, 5, 10, 20, 30, 50, 100, 200)
+BUDGET_LADDER = (1, 2, 3, 5, 10, 20, 30, 50, 100, 200, 500, 1000)
 
 
 def main(argv=None):
@@ -77,13 +77,14 @@ def main(argv=None):
     assessed = [assess(pr, G) for pr, G in zip(problems, ref_gains)]  # (J, KKT, success, MC test) each
     ref_costs = np.array([a[0] for a in assessed])
     ref_stat = [a[1] for a in assessed]
-    reach_s, reach_budget = float("nan"), None
+    reach_s, reach_budget, ladder = float("nan"), None, []
     for budget in BUDGET_LADDER:
         t = time.perf_counter()
         trial = gain_schedule(model, grid, start, max_iterations=budget)
         elapsed = time.perf_counter() - t
         below = np.asarray(trial.cost)[ref_idx] <= ref_costs * (1 + 1e-9)
         print(f"budget {budget}: {elapsed:.2f} s, {int(below.sum())}/{len(ref_idx)} at or below the reference", flush=True)
+        ladder.append(f"{budget}: {elapsed:.1f} s, {int(below.sum())}/{len(ref_idx)}")
         if below.all():
             reach_s, reach_budget = elapsed, budget
             break
@@ -109,6 +110,8 @@ def main(argv=None):
         "every timed element's J is at most the reference's final J there; its wall time for all n elements; "
         "speed-up = the reference loop's extrapolated time for n designs over it.",
         "cost ratio < 1: jflex reached a lower J than the reference on the same element.",
+        "ladder (budget: wall time for all n elements, timed elements at or below the reference's J): "
+        + "; ".join(ladder) + ".",
     ])
 
 

@@ -39,7 +39,10 @@ from ._sweep import CompensatorController, SweepResult, _scaled_plant, as_contro
 from ._timescale import fast_subsystem, two_time_scale
 
 #: Options of the batched interior-point loop (as in `jflex._optimise`; mu0 relative to J(G0)).
-BATCH_DEFAULTS = dict(mu0=1e-2, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=60, max_iterations=3000,
+#: mu0 = 1e-4 (not the single design's 1e-2): from the q2 = 0 stabilising start, (1, 3),
+#: rho = 1e-6, 60 inner iterations, the loop ends at J 33.7 at q2 = 0 and 17.3 at q2 = 45 deg
+#: against 65.7 and 74.8 with mu0 = 1e-2 (and 37.5, 17.5 with mu0 = 1e-6).
+BATCH_DEFAULTS = dict(mu0=1e-4, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=60, max_iterations=3000,
                       max_stages=200)
 
 

@@ -10,7 +10,7 @@ from test_sweep import stabilising_compensator  # the same cached start as tests
 import jflex
 from jflex._compensator import CompensatorStructure, ltr_problem
 from jflex._compensator import ltr_cost
-from jflex._multimodel import _multi_model, gain_schedule, multi_model_design
+from jflex._multimodel import BATCH_DEFAULTS, _multi_model, gain_schedule, multi_model_design
 from jflex._optimise import _autodiff_model, _Objective, _phi, design_compensator
 from jflex._sweep import CompensatorController
 
@@ -42,7 +42,8 @@ def test_schedule_element_at_q2_zero_equals_single_design(schedule, paper_mu_mod
     K = jflex.full_state_design(plant).K
     np.testing.assert_allclose(schedule.K_full[0], np.asarray(K), rtol=1e-10, atol=1e-14)
     problem = ltr_problem(plant.A, plant.B, plant.C, K, (1, 3), 1e-6)
-    single = design_compensator(problem, G0=start.G, max_iterations=ITERATIONS)
+    single = design_compensator(problem, G0=start.G, max_iterations=ITERATIONS, mu0=BATCH_DEFAULTS["mu0"],
+                                max_inner=BATCH_DEFAULTS["max_inner"])
     np.testing.assert_allclose(schedule.G[0], np.asarray(single.G), rtol=1e-8)
     np.testing.assert_allclose(schedule.cost[0], single.cost, rtol=1e-9)
     assert bool(schedule.converged[0]) == single.converged
