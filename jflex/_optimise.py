@@ -253,6 +253,7 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
         next_mu = jnp.where(stage_done, st.mu * mu_factor, st.mu)
         # A stalled stage ends the run: the barrier point is then within rounding of the margin.
         next_stage = jnp.where(stage_done, jnp.where(last_stage | stalled, max_stages, st.stage + 1), st.stage)
+        # (Under vmap this cond becomes a select: the model is then evaluated twice per iteration.)
         f_cur, g_cur, H_cur = jax.lax.cond(stage_done & ~last_stage, lambda: model(G, next_mu), lambda: current)
         return _TRState(
             G=G,
