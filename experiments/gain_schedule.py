@@ -9,8 +9,10 @@
 3. `multi_model_design` over q2 in {-60, -30, 0, 30, 60} deg (sum of the LTR costs),
    from its own stabilising start (the q2 = 0 design does not meet the margin at
    +-30 deg and beyond), checked on 361 values of q2; the sweep plot compares it
-   with the single-point design (multi_model_sweep.png), and multi_model.txt lists
-   the cost of both designs at each design configuration.
+   with the single-point design (multi_model_sweep.png), and gain_schedule.txt lists
+   the multi-model design's cost at each design configuration;
+4. the gain schedule again, warm-started from the multi-model design
+   (gain_schedule_from_multi_model.png).
 """
 
 import argparse
@@ -51,6 +53,15 @@ def main(argv=None):
                  f"{np.round(multi.costs, 3).tolist()}, {multi.iterations} iterations, converged {multi.converged}, "
                  f"stationarity {multi.stationarity:.2e}, {multi.wall_time_s:.1f} s, "
                  f"stable on the 361-point grid: {multi.stable_on_check_grid}")
+    # The gain schedule again, warm-started from the multi-model design (it meets the margin on a wider range).
+    wide = gain_schedule(params, np.linspace(-np.pi / 2, np.pi / 2, args.n), multi.controller,
+                         max_iterations=args.iterations)
+    plot_gain_schedule(os.path.join(args.out, "gain_schedule_from_multi_model.png"), wide,
+                       title="Gain schedule warm-started from the multi-model design")
+    lines.append("gain schedule from the multi-model design:")
+    lines.extend(wide.messages())
+    lines.append(f"not converged at q2 (deg): {np.round(np.degrees(wide.not_converged_q2()), 1).tolist()}; "
+                 f"J: {np.round(np.asarray(wide.cost), 2).tolist()}")
     grid = q2_grid_with_zero(361)
     single = sweep(params, grid, start)
     results = {"single-point (q2 = 0)": single}
