@@ -14,13 +14,16 @@ and its LU factors are shared by the primal solve, the adjoint (transposed)
 solve and the p q tangent solves of each (one matrix right-hand side): two
 factorisations for J and b together instead of about eight.
 
-Directional derivatives along the unit gain directions E_k (dA = -B~ E_k C~):
+Directional derivatives along the unit gain directions E_k (dA = -B~ E_k C~),
+with L_s^{-1}(W) the X solving A_s X + X A_s^T + W = 0 and L_s^{-T}(W) the X
+solving A_s^T X + X A_s + W = 0:
 
     dL_k = L_s^{-1}(dA L + L dA^T),           dS_k = L_s^{-T}(dA^T S + S dA + dQ_t),
     dg_k = 2 (R E_k C~ L C~^T + R G C~ dL_k C~^T - B~^T dS_k L C~^T - B~^T S dL_k C~^T),
 
 the derivative of the gradient of eq. (22c), g = 2 (R G C~ L C~^T - B~^T S L C~^T),
-and likewise for the barrier. The tests compare all three outputs with
+and likewise for the barrier. The formulas use the symmetry of Q, R and X0~
+(hence of L and S), which `jflex.ltr_problem` guarantees. The tests compare all three outputs with
 ``jax.hessian`` through `solve_lyapunov`.
 """
 

@@ -371,7 +371,7 @@ def _multi_model_run(objs, G0, margin, temperature, aggregate, opts):
 def multi_model_design(
     params: ArmParams,
     q2_values,
-    start: Any,
+    start: Any = None,
     *,
     payload_masses=None,
     structure: CompensatorStructure | None = None,
@@ -428,7 +428,10 @@ def multi_model_design(
         if not isinstance(start, CompensatorController):
             raise ValueError("multi_model_design needs a compensator start (G and its structure) or None")
         structure = start.structure
-    structure = structure or CompensatorStructure((1, 3))
+    if structure is None:
+        structure = CompensatorStructure((1, 3))
+    elif not isinstance(structure, CompensatorStructure):
+        structure = CompensatorStructure(tuple(structure))
     mu_design = two_time_scale(params, 0.0).mu
     problems = []
     for qi, pi in zip(q2, payload):

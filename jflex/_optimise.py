@@ -20,7 +20,8 @@ Lyapunov equation of the Cayley transform of A_c / max_pole_magnitude (finite
 iff all poles lie inside that disc), is minimised for a decreasing sequence of
 mu by a trust-region Newton method with the exact Hessian (the closed forms of
 `jflex._ltr_derivatives`, one Kronecker factorisation per Lyapunov operator,
-checked against jax.hessian through `solve_lyapunov` in the tests), in
+checked against jax.hessian through `solve_lyapunov` in the tests; with the
+pole-magnitude barrier, jax.hessian itself), in
 coordinates relative to the gains of each stage (the gains
 reach 1e4 to 1e7 at rho = 1e-6). Every trial point that violates the margin is
 rejected. The loop is driven from Python in compiled chunks of iterations
@@ -250,17 +251,19 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
         stalled = radius < 1e-13
         stage_done = (rs <= inner_tol) | (st.stage_iter + 1 >= max_inner) | stalled
         last_stage = st.mu * mu_factor < mu_final * jnp.abs(current[0])
-        next_mu = jnp.where(stage_done, st.mu * mu_factor, st.mu)
         # A stalled stage ends the run: the barrier point is then within rounding of the margin.
+        run_ends = last_stage | stalled | (st.stage + 1 >= max_stages) | (st.iterations + 1 >= max_iterations)
+        new_mu = stage_done & ~run_ends
+        next_mu = jnp.where(new_mu, st.mu * mu_factor, st.mu)
         next_stage = jnp.where(stage_done, jnp.where(last_stage | stalled, max_stages, st.stage + 1), st.stage)
         # (Under vmap this cond becomes a select: the model is then evaluated twice per iteration.)
-        f_cur, g_cur, H_cur = jax.lax.cond(stage_done & ~last_stage, lambda: model(G, next_mu), lambda: current)
+        f_cur, g_cur, H_cur = jax.lax.cond(new_mu, lambda: model(G, next_mu), lambda: current)
         return _TRState(
             G=G,
             f=f_cur,
             g=g_cur,
             H=H_cur,
-            mu=jnp.where(last_stage, st.mu, next_mu),
+            mu=next_mu,
             radius=jnp.where(stage_done, jnp.maximum(radius, 1.0), radius),
             scale=jnp.where(stage_done, rescale(G), st.scale),
             stage_iter=jnp.where(stage_done, 0, st.stage_iter + 1),
@@ -310,15 +313,17 @@ def _barrier_newton_host(make_model, args, G0, mu0, loop_options, on_chunk=None)
     ``make_model(*args)`` returns model(G, mu) (see `_trust_region_loop`);
     ``args`` is a pytree (arrays traced, so a new problem of the same shapes
     does not recompile); ``loop_options`` a tuple of (name, value) pairs,
-    ``max_iterations`` may be an array; ``on_chunk(iterates, ran)``, if given,
-    is called after every call with the chunk's iterates (chunk, p, q) and a
-    mask of the iterations that ran.
+    ``max_iterations`` may be an array; ``on_chunk(began, iterates, ran)``, if
+    given, is called after every call with the ``time.perf_counter()`` at which
+    the call began, the chunk's iterates (chunk, p, q) and a mask of the
+    iterations that ran.
     """
     st, go = _host_loop_init(make_model, args, G0, mu0, loop_options)
     while bool(go):
+        began = time.perf_counter()
         st, go, Gs, ran = _host_loop_chunk(make_model, args, st, loop_options, HOST_LOOP_CHUNK)
         if on_chunk is not None:
-            on_chunk(Gs, ran)
+            on_chunk(began, Gs, ran)
     return st
 
 
@@ -357,10 +362,10 @@ def stabilising_start(
     problems = (problem,) if isinstance(problem, LTRProblem) else tuple(problem)
     if not problems or not all(isinstance(p, LTRProblem) for p in problems):
         raise ValueError("stabilising_start needs an LTRProblem or a non-empty sequence of them")
-    kinds = {(p.structure.obs_indices, p.A_aug.shape) for p in problems}
+    kinds = {(p.structure.obs_indices, p.A_aug.shape, p.n_gains) for p in problems}
     if len(kinds) != 1:
         raise ValueError("stabilising_start: the problems must have the same structure and plant size, got "
-                         f"(obs_indices, augmented shape) {sorted(kinds)}")
+                         f"(obs_indices, augmented shape, gain shape) {sorted(kinds)}")
     G = jnp.zeros(problems[0].n_gains) if G0 is None else _check_gain(problems[0], G0)
 
     def abscissa(G):
@@ -626,7 +631,7 @@ def _optax_step(obj, x, state, fx, scale, mu, formulation, margin, max_pole_magn
 
 
 def _optax_stage(obj, x, scale, mu, formulation, margin, max_pole_magnitude, which, steps, learning_rate):
-    """`steps` optimiser steps on phi_mu(x * scale) from x, driven from Python (see `_trust_region_loop`)."""
+    """`steps` optimiser steps on phi_mu(x * scale) from x, driven from Python, one jitted step per call."""
     args = (scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate)
     state, fx = _optax_init(obj, x, *args)
     for _ in range(steps):
@@ -823,16 +828,12 @@ def design_compensator(
     history = None
     iterates = []
 
-    last = [0.0]
-
-    def record(Gs, ran):
-        # A chunk's iterations run in one compiled call: the time since the last
-        # chunk (set-up in between included) is spread evenly over them.
-        now = time.perf_counter() - t0
+    def record(began, Gs, ran):
+        # A chunk's iterations run in one compiled call: its wall time is spread evenly over them.
+        start, now = began - t0, time.perf_counter() - t0
         Gs = np.asarray(Gs)[np.asarray(ran)]
         for k, G in enumerate(Gs):
-            iterates.append((last[0] + (now - last[0]) * (k + 1) / len(Gs), G))
-        last[0] = now
+            iterates.append((start + (now - start) * (k + 1) / len(Gs), G))
 
     on_chunk = record if record_iterates else None
     if method == "barrier-newton":

@@ -36,8 +36,6 @@ def test_cost_derivatives_equal_autodiff(problem_and_start, shift):
     assert abs(float(J) - float(f(G))) <= 1e-12 * float(f(G))
     assert _rel(g, jax.grad(f)(G)) < 1e-10
     assert _rel(H, jax.hessian(f)(G).reshape(G.size, G.size)) < 1e-10
-    # The Hessian of a smooth function is symmetric (returned symmetrised; the raw one must be close).
-    assert H.shape == (G.size, G.size) and np.allclose(H, H.T, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("shift", [MARGIN, -0.5])

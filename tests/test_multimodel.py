@@ -124,8 +124,8 @@ def test_multi_model_from_its_own_stabilising_start(wide_multi, paper_mu_params,
     # cannot start a design that includes q2 = 120 deg ...
     with pytest.raises(ValueError, match="does not meet the margin"):
         multi_model_design(paper_mu_params, WIDE_Q2, start)
-    # ... start=None finds one gain that meets it at both configurations at once, and every barrier
-    # iterate keeps it there.
+    # ... start=None finds one gain that meets it at both configurations at once, and the barrier
+    # method's result still meets it at both.
     assert wide_multi.structure.obs_indices == (1, 3)
     assert np.all(wide_multi.spectral_abscissae < -0.01)
     assert np.all(np.isfinite(wide_multi.costs))

@@ -171,9 +171,10 @@ def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_prob
     # iteration, times increasing, the last iterate being the returned gain, and 20 Newton
     # iterations lower J below J(start) (the same decrease test_default_design_is_feasible_and_improves
     # checks on the returned design).
-    d = design_compensator(paper_problem, None, start, max_iterations=20, max_inner=30, record_iterates=True)
+    # 40 iterations: more than one compiled chunk of the host loop (HOST_LOOP_CHUNK = 32).
+    d = design_compensator(paper_problem, None, start, max_iterations=40, max_inner=30, record_iterates=True)
     iterates = d.history["iterates"]
-    assert len(iterates) == d.iterations == 20
+    assert len(iterates) == d.iterations == 40
     times = np.array([t for t, _ in iterates])
     assert np.all(np.diff(times) > 0) and times[-1] <= d.wall_time_s
     np.testing.assert_array_equal(iterates[-1][1], np.asarray(d.G))
@@ -202,3 +203,25 @@ def test_stabilising_start_for_several_problems_rejects_mixed_structures(paper_p
         stabilising_start([paper_problem, other])
     with pytest.raises(ValueError, match="non-empty"):
         stabilising_start([])
+
+
+def test_chunked_host_loop_equals_while_loop(paper_problem, start):
+    # The host-driven loop (compiled chunks of 32 iterations) and the lax.while_loop run the same body:
+    # 75 iterations with 10 inner iterations per barrier stage cross two chunk boundaries and several
+    # changes of mu, and must give the same iterate, cost, iteration and stage counts (same operations
+    # in two compiled programs: equal to rounding).
+    import jax.numpy as jnp
+
+    from jflex._optimise import _barrier_newton_host, _barrier_newton_run, _Objective, _phi_model
+
+    obj = _Objective(paper_problem, start)
+    mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
+    opts = dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=10, max_stages=200)
+    host = _barrier_newton_host(_phi_model, (obj, "margin", MARGIN, None), start, mu0,
+                                tuple(sorted(opts.items())) + (("max_iterations", jnp.asarray(75)),))
+    loop = jax.jit(lambda G0, mu0: _barrier_newton_run(_phi_model(obj, "margin", MARGIN, None), G0, mu0,
+                                                       max_iterations=75, **opts))(start, mu0)
+    assert int(host.iterations) == int(loop.iterations) == 75
+    assert int(host.stage) == int(loop.stage) >= 7
+    np.testing.assert_allclose(np.asarray(host.G), np.asarray(loop.G), rtol=1e-10)
+    np.testing.assert_allclose(float(host.f), float(loop.f), rtol=1e-10)
