@@ -33,7 +33,15 @@ from ._batch import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
 from ._compensator import CompensatorStructure, closed_loop, ltr_cost, ltr_problem
 from ._dynamics import ArmModel, arm_model
 from ._linalg import lqr
-from ._optimise import KKT_TOLERANCE, _barrier_newton_run, _feasible, _Objective, _phi_model, stabilising_start
+from ._optimise import (
+    KKT_TOLERANCE,
+    _barrier_newton_run,
+    _feasible,
+    _Objective,
+    _phi_model,
+    _sum_models,
+    stabilising_start,
+)
 from ._params import ArmParams
 from ._sweep import CompensatorController, SweepResult, _scaled_plant, as_controller, check_grid, sweep
 from ._timescale import fast_subsystem, two_time_scale
@@ -337,22 +345,20 @@ def _multi_model(objs, margin, temperature, aggregate):
     while_loop body deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see gain_schedule).
     """
     models = [_phi_model(obj, "margin", margin, None) for obj in objs]
+    if aggregate == "sum":
+        return _sum_models(models)
 
     def model(G, mu):
         values, grads, hessians = (jnp.stack(x) for x in zip(*(m(G, mu) for m in models)))
         grads = grads.reshape(len(models), -1)
         finite = jnp.all(jnp.isfinite(values))
-        if aggregate == "sum":
-            f, w = jnp.sum(values), jnp.ones(len(models))
-        else:
-            # T log sum exp(phi_i / T): weights softmax(phi / T), Hessian
-            # sum_i w_i H_i + (sum_i w_i g_i g_i^T - g g^T) / T.
-            safe = jnp.where(finite, values, 0.0)
-            f, w = temperature * jax.nn.logsumexp(safe / temperature), jax.nn.softmax(safe / temperature)
+        # T log sum exp(phi_i / T): weights softmax(phi / T), Hessian
+        # sum_i w_i H_i + (sum_i w_i g_i g_i^T - g g^T) / T.
+        safe = jnp.where(finite, values, 0.0)
+        f, w = temperature * jax.nn.logsumexp(safe / temperature), jax.nn.softmax(safe / temperature)
         g = w @ grads
         H = jnp.einsum("i,ijk->jk", w, hessians)
-        if aggregate != "sum":
-            H = H + (jnp.einsum("i,ij,ik->jk", w, grads, grads) - jnp.outer(g, g)) / temperature
+        H = H + (jnp.einsum("i,ij,ik->jk", w, grads, grads) - jnp.outer(g, g)) / temperature
         return jnp.where(finite, f, jnp.inf), g.reshape(G.shape), H
 
     return model

@@ -36,6 +36,7 @@ point), are there for comparison and as cross-checks.
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any, Sequence
 
@@ -55,7 +56,7 @@ from ._compensator import (
     ltr_problem,
     moerder_calise_gain,
 )
-from ._linalg import solve_lyapunov
+from ._linalg import solve_lyapunov, spectral_abscissa
 from ._ltr_derivatives import cost_derivatives, log_trace_derivatives
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
@@ -369,7 +370,7 @@ def stabilising_start(
     G = jnp.zeros(problems[0].n_gains) if G0 is None else _check_gain(problems[0], G0)
 
     def abscissa(G):
-        return max(float(jnp.max(jnp.real(_eigvals(closed_loop(p, G))))) for p in problems)
+        return max(float(spectral_abscissa(closed_loop(p, G))) for p in problems)
 
     for _ in range(max_stages):
         alpha = abscissa(G)
@@ -383,15 +384,24 @@ def stabilising_start(
 def _stabilise_model(problems, c):
     """model of sum_i log trace X_c,i, (A_c,i(G) - c I) X + X (.)^T + I = 0: finite iff every alpha_i < c (mu unused)."""
 
-    def one(problem, G):
+    def one(problem, G, _mu):
         ok = jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))) < c
         # At an infeasible trial point the derivatives are never used (its value is inf: rejected).
         b, g, H = log_trace_derivatives(problem, G, shift=-c)
         return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
 
-    def model(G, _mu):
-        # A Python sum, not a vmap: see `jflex._multimodel` (batched LAPACK deadlock on CPU).
-        parts = [one(p, G) for p in problems]
+    return _sum_models([functools.partial(one, p) for p in problems])
+
+
+def _sum_models(models):
+    """model(G, mu) -> the sums of the models' (value, gradient, Hessian); inf if any value is.
+
+    A Python sum, not a vmap: a vmap of the models inside the optimiser's loop
+    deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see `jflex.gain_schedule`).
+    """
+
+    def model(G, mu):
+        parts = [m(G, mu) for m in models]
         return tuple(sum(x[i] for x in parts) for i in range(3))
 
     return model
