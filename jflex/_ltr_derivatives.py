@@ -6,34 +6,171 @@ gradient and Hessian of
     J(G) = trace(Q_t(G) L),   A_s L + L A_s^T + X0~ = 0          (eq. 21-22),
     b(G) = log trace X,       A_s X + X A_s^T + I = 0            (the margin barrier),
 
-with A_s = A~ - B~ G C~ + shift I and Q_t(G) = Q + C~^T G^T R G C~.
-``jax.hessian`` through `jflex.solve_lyapunov` gets them exactly, but
-refactors the Kronecker form of every Lyapunov operator for every solve of the
-forward, adjoint and tangent passes. Here each operator A_s is factored once
-and its LU factors are shared by the primal solve, the adjoint (transposed)
-solve and the p q tangent solves of each (one matrix right-hand side): two
-factorisations for J and b together instead of about eight.
+with A_s = A~ - B~ G C~ + shift I and Q_t(G) = Q + C~^T G^T R G C~. The
+gradient of J is eq. (22c), g = 2 U^T L C~^T with U = (R G C~)^T - S B~ and
+A_s^T S + S A_s + Q_t = 0.
 
-Directional derivatives along the unit gain directions E_k (dA = -B~ E_k C~),
-with L_s^{-1}(W) the X solving A_s X + X A_s^T + W = 0 and L_s^{-T}(W) the X
-solving A_s^T X + X A_s + W = 0:
+Eigen-basis solver (the default). With A_c = V diag(lambda) V^-1 (one
+eigendecomposition serves J at shift 0, the barrier at the margin and the
+feasibility test), the Lyapunov equation A_s X + X A_s^T + Q = 0 is solved by
+
+    X = V [-(V^-1 Q V^-T) / D] V^T,   D_ij = lambda_i + lambda_j + 2 shift,
+
+and its transpose by X = V^-T [-(V^T Q V) / D] V^-1, each followed by two
+steps of iterative refinement on the real residual (O(n^3) per solve instead
+of the O(n^6) of a Kronecker factorisation). The derivative of the gradient
+along the unit gain E_ij = e_i e_j^T (dA = -b_i c_j^T, b_i a column of B~, c_j a
+row of C~) needs the tangents dL and dS of rank-two right-hand sides, whose
+eigen-basis forms are outer products divided by D. Contracted with the
+projections the gradient takes, the Hessian is
+
+    H[ij, ab] = 2 (R_ai (C~ L C~^T)_jb + T1 + T2 + T1^T + T2^T)[ij, ab],
+    T1[ij, ab] = sum_mn nu_ma beta_mi F_mn eta_nj gamma_nb,
+    T2[ij, ab] = sum_mn nu_ma eta_mj F_mn beta_ni gamma_nb,
+
+with F = 1 / D, beta = V^-1 B~, eta = V^-1 L C~^T, nu = V^T U, gamma = V^T C~^T
+(the transpose ^T swaps (ij) and (ab)): O(n^2 p^2 q^2) work, no tangent solve.
+The barrier is the same with L -> X, U -> -S_m B~ (A_s^T S_m + S_m A_s + I = 0)
+and no R term. Both use the symmetry of Q, R and X0~, which `jflex.ltr_problem`
+guarantees.
+
+Kronecker solver (the reference, and the fallback). The Kronecker form of each
+operator is factored once (`jflex._linalg._kron_factor`) and shared by the
+primal, adjoint and p q tangent solves
 
     dL_k = L_s^{-1}(dA L + L dA^T),           dS_k = L_s^{-T}(dA^T S + S dA + dQ_t),
     dg_k = 2 (R E_k C~ L C~^T + R G C~ dL_k C~^T - B~^T dS_k L C~^T - B~^T S dL_k C~^T),
 
-the derivative of the gradient of eq. (22c), g = 2 (R G C~ L C~^T - B~^T S L C~^T),
-and likewise for the barrier. The formulas use the symmetry of Q, R and X0~
-(hence of L and S), which `jflex.ltr_problem` guarantees. The tests compare all three outputs with
+with L_s^{-1}(W) the X solving A_s X + X A_s^T + W = 0 and L_s^{-T}(W) that of
+A_s^T X + X A_s + W = 0. With ``solver="auto"`` the eigen-basis result is used
+unless its refined residual is above `EIGEN_RESIDUAL_TOLERANCE` or the
+eigenvector matrix is numerically singular (a nearly defective A_c), and the
+Kronecker one otherwise (a `lax.cond`: under vmap both are computed).
+
+Measured (CPU, one thread, paper problem (2, 2), 24 gains, n = 12): J and the
+barrier with their gradients and Hessians in 0.32 ms by the eigen basis against
+2.7 ms by the Kronecker factorisations; they agree to 1e-11 relative or to the
+conditioning of the point (a closed-loop pair 3.5e-9 from the margin: the
+barrier's trace then has a relative condition of about 1e-6 for both solvers,
+checked against a 40-digit solve). The tests compare all three solvers with
 ``jax.hessian`` through `solve_lyapunov`.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Complex, Float
 
 from ._compensator import LTRProblem, closed_loop
 from ._linalg import _kron_factor, _kron_solve
+
+SOLVERS = ("auto", "eig", "kron")
+
+#: Relative residual above which ``solver="auto"`` falls back to the Kronecker solve.
+EIGEN_RESIDUAL_TOLERANCE = 1e-10
+#: Condition number of the eigenvector matrix above which ``solver="auto"`` falls back.
+EIGENVECTOR_CONDITION_LIMIT = 1e10
+
+
+class EigenFactor(NamedTuple):
+    """A = V diag(lam) V^-1, shared by every Lyapunov solve of the shifted loops A + s I."""
+
+    A: Float[Array, "n n"]
+    lam: Complex[Array, " n"]
+    V: Complex[Array, "n n"]
+    Vinv: Complex[Array, "n n"]
+
+
+def eigen_factor(A: Float[Array, "n n"]) -> EigenFactor:
+    """The eigendecomposition of A (for `_eig_solve`)."""
+    lam, V = jnp.linalg.eig(A)
+    return EigenFactor(A, lam, V, jnp.linalg.inv(V))
+
+
+def _eig_condition(factor: EigenFactor) -> Float[Array, ""]:
+    return jnp.linalg.norm(factor.V) * jnp.linalg.norm(factor.Vinv)
+
+
+def _inverse_sums(factor: EigenFactor, shift) -> Complex[Array, "n n"]:
+    lam = factor.lam + shift
+    return 1.0 / (lam[:, None] + lam[None, :])
+
+
+def _eig_solve(factor: EigenFactor, Q, *, shift=0.0, transpose=False, refine=2):
+    """X with A_s X + X A_s^T + Q = 0 (A_s^T X + X A_s + Q = 0 if transpose), A_s = A + shift I.
+
+    Returns:
+        (X, relative residual max|Q + A_s X + X A_s^T| / (max|Q| + 2 max|A_s| max|X|)).
+    """
+    A, _, V, W = factor
+    F = _inverse_sums(factor, shift)
+    As = A + shift * jnp.eye(A.shape[0], dtype=A.dtype)
+    if transpose:
+        As = As.T
+
+        def once(Q):
+            return (W.T @ (-(V.T @ Q @ V) * F) @ W).real
+    else:
+
+        def once(Q):
+            return (V @ (-(W @ Q @ W.T) * F) @ V.T).real
+
+    def residual(X):
+        return Q + As @ X + X @ As.T
+
+    X = once(Q)
+    for _ in range(refine):
+        X = X + once(residual(X))
+    scale = jnp.max(jnp.abs(Q)) + 2 * jnp.max(jnp.abs(As)) * jnp.max(jnp.abs(X))
+    return X, jnp.max(jnp.abs(residual(X))) / scale
+
+
+def _pair_hessian(beta, eta, nu, gamma, F):
+    """2 (T1 + T2 + T1^T + T2^T) of the module docstring, as a (p q, p q) matrix."""
+    p, q = beta.shape[1], gamma.shape[1]
+    T1 = jnp.einsum("mai,mn,njb->ijab", nu[:, :, None] * beta[:, None, :], F, eta[:, :, None] * gamma[:, None, :])
+    T2 = jnp.einsum("maj,mn,nib->ijab", nu[:, :, None] * eta[:, None, :], F, beta[:, :, None] * gamma[:, None, :])
+    T = (T1 + T2).real.reshape(p * q, p * q)
+    return 2.0 * (T + T.T)
+
+
+# --------------------------------------------------------------------------- eigen basis
+
+
+def _cost_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
+    B, C, R = problem.B_aug, problem.C_aug, problem.R
+    p, q = G.shape
+    RGC = R @ G @ C
+    Qt = problem.Q + C.T @ G.T @ RGC
+    L, rL = _eig_solve(factor, problem.X0, shift=shift)
+    S, rS = _eig_solve(factor, Qt, shift=shift, transpose=True)
+    U = RGC.T - S @ B
+    LCt = L @ C.T
+    V, W = factor.V, factor.Vinv
+    H = _pair_hessian(W @ B, W @ LCt, V.T @ U, V.T @ C.T, _inverse_sums(factor, shift))
+    H = H + 2.0 * jnp.einsum("ai,jb->ijab", R, C @ LCt).reshape(p * q, p * q)
+    return (jnp.trace(Qt @ L), 2.0 * U.T @ LCt, H), jnp.maximum(rL, rS)
+
+
+def _log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
+    B, C = problem.B_aug, problem.C_aug
+    eye = jnp.eye(B.shape[0], dtype=B.dtype)
+    X, rX = _eig_solve(factor, eye, shift=shift)
+    Sm, rS = _eig_solve(factor, eye, shift=shift, transpose=True)
+    T = jnp.trace(X)
+    XCt = X @ C.T
+    U = -Sm @ B
+    gT = 2.0 * U.T @ XCt
+    V, W = factor.V, factor.Vinv
+    HT = _pair_hessian(W @ B, W @ XCt, V.T @ U, V.T @ C.T, _inverse_sums(factor, shift))
+    gv = gT.ravel()
+    return (jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2), jnp.maximum(rX, rS)
+
+
+# --------------------------------------------------------------------------- Kronecker
 
 
 def _unit_directions(problem: LTRProblem, G):
@@ -44,22 +181,7 @@ def _unit_directions(problem: LTRProblem, G):
     return E, dA
 
 
-def cost_derivatives(
-    problem: LTRProblem, G: Float[Array, "p q"], *, shift: float | Array = 0.0
-) -> tuple[Float[Array, ""], Float[Array, "p q"], Float[Array, "k k"]]:
-    """J(G), its gradient (eq. 22c) and its Hessian (k = p q, row-major vec of G), for the loop A_c + shift I.
-
-    No stability test: for an unstable loop the numbers are those of the linear
-    equations (the caller tests feasibility, as `ltr_cost(check=False)`).
-
-    Arguments:
-        problem: the `LTRProblem`.
-        G: the gain [N P_w].
-        shift: prescribed degree of stability delta (0: the paper's cost).
-
-    Returns:
-        (J, grad J of the shape of G, Hessian of shape (p q, p q)).
-    """
+def _cost_kron(problem: LTRProblem, G, shift):
     n = problem.A_aug.shape[0]
     B, C, R = problem.B_aug, problem.C_aug, problem.R
     factor = _kron_factor(closed_loop(problem, G) + shift * jnp.eye(n))
@@ -82,23 +204,7 @@ def cost_derivatives(
     return J, grad, 0.5 * (H + H.T)
 
 
-def log_trace_derivatives(
-    problem: LTRProblem, G: Float[Array, "p q"], *, shift: float | Array = 0.0
-) -> tuple[Float[Array, ""], Float[Array, "p q"], Float[Array, "k k"]]:
-    """b(G) = log trace X, (A_c + shift I) X + X (.)^T + I = 0, its gradient and Hessian.
-
-    With shift = margin this is the interior-point barrier of the constraint
-    alpha(A_c) <= -margin; with shift = -c the stabilising start's function of
-    the bound c. No stability test (the caller tests feasibility).
-
-    Arguments:
-        problem: the `LTRProblem`.
-        G: the gain [N P_w].
-        shift: the shift of the loop.
-
-    Returns:
-        (b, grad b of the shape of G, Hessian of shape (p q, p q)).
-    """
+def _log_trace_kron(problem: LTRProblem, G, shift):
     n = problem.A_aug.shape[0]
     B, C = problem.B_aug, problem.C_aug
     eye = jnp.eye(n)
@@ -117,3 +223,101 @@ def log_trace_derivatives(
     HT = 0.5 * (HT + HT.T)
     gv = gT.ravel()
     return jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2
+
+
+# --------------------------------------------------------------------------- public
+
+
+def _check_solver(solver):
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+
+
+def derivatives(
+    problem: LTRProblem,
+    G: Float[Array, "p q"],
+    terms: tuple[tuple[str, float], ...],
+    *,
+    solver: str = "auto",
+    factor: EigenFactor | None = None,
+    skip_fallback: Array | bool = False,
+) -> tuple:
+    """Value, gradient and Hessian of several cost terms of one loop, sharing one eigendecomposition.
+
+    Arguments:
+        problem: the `LTRProblem`.
+        G: the gain [N P_w].
+        terms: pairs (kind, shift), kind "cost" (J of the loop A_c + shift I)
+            or "log_trace" (log trace X of that loop).
+        solver: "auto" (eigen basis, Kronecker where the eigen basis is not
+            accurate), "eig" or "kron" (see the module docstring).
+        factor: `eigen_factor(closed_loop(problem, G))`, if the caller has it.
+        skip_fallback: where True, "auto" returns the eigen-basis result even
+            if inaccurate (for a point whose value the caller discards).
+
+    Returns:
+        One (value, gradient of the shape of G, Hessian (p q, p q)) per term.
+        No stability test: for an unstable loop the numbers are those of the
+        linear equations (the caller tests feasibility).
+    """
+    _check_solver(solver)
+    kron = {"cost": _cost_kron, "log_trace": _log_trace_kron}
+    eig = {"cost": _cost_eig, "log_trace": _log_trace_eig}
+    if any(kind not in kron for kind, _ in terms):
+        raise ValueError(f"term kinds must be 'cost' or 'log_trace', got {[k for k, _ in terms]}")
+
+    def by_kron():
+        return tuple(kron[kind](problem, G, shift) for kind, shift in terms)
+
+    if solver == "kron":
+        return by_kron()
+    factor = eigen_factor(closed_loop(problem, G)) if factor is None else factor
+    parts = [eig[kind](problem, G, factor, shift) for kind, shift in terms]
+    values = tuple(v for v, _ in parts)
+    if solver == "eig":
+        return values
+    accurate = (jnp.max(jnp.stack([r for _, r in parts])) <= EIGEN_RESIDUAL_TOLERANCE) & (
+        _eig_condition(factor) <= EIGENVECTOR_CONDITION_LIMIT)
+    accurate = accurate | skip_fallback
+    return jax.lax.cond(accurate, lambda: values, by_kron)
+
+
+def cost_derivatives(
+    problem: LTRProblem, G: Float[Array, "p q"], *, shift: float | Array = 0.0, solver: str = "auto"
+) -> tuple[Float[Array, ""], Float[Array, "p q"], Float[Array, "k k"]]:
+    """J(G), its gradient (eq. 22c) and its Hessian (k = p q, row-major vec of G), for the loop A_c + shift I.
+
+    No stability test: for an unstable loop the numbers are those of the linear
+    equations (the caller tests feasibility, as `ltr_cost(check=False)`).
+
+    Arguments:
+        problem: the `LTRProblem`.
+        G: the gain [N P_w].
+        shift: prescribed degree of stability delta (0: the paper's cost).
+        solver: "auto", "eig" or "kron" (see `derivatives`).
+
+    Returns:
+        (J, grad J of the shape of G, Hessian of shape (p q, p q)).
+    """
+    return derivatives(problem, G, (("cost", shift),), solver=solver)[0]
+
+
+def log_trace_derivatives(
+    problem: LTRProblem, G: Float[Array, "p q"], *, shift: float | Array = 0.0, solver: str = "auto"
+) -> tuple[Float[Array, ""], Float[Array, "p q"], Float[Array, "k k"]]:
+    """b(G) = log trace X, (A_c + shift I) X + X (.)^T + I = 0, its gradient and Hessian.
+
+    With shift = margin this is the interior-point barrier of the constraint
+    alpha(A_c) <= -margin; with shift = -c the stabilising start's function of
+    the bound c. No stability test (the caller tests feasibility).
+
+    Arguments:
+        problem: the `LTRProblem`.
+        G: the gain [N P_w].
+        shift: the shift of the loop.
+        solver: "auto", "eig" or "kron" (see `derivatives`).
+
+    Returns:
+        (b, grad b of the shape of G, Hessian of shape (p q, p q)).
+    """
+    return derivatives(problem, G, (("log_trace", shift),), solver=solver)[0]

@@ -19,9 +19,10 @@ the margin holds, and -> inf like -log(distance) at the margin) and X_r the
 Lyapunov equation of the Cayley transform of A_c / max_pole_magnitude (finite
 iff all poles lie inside that disc), is minimised for a decreasing sequence of
 mu by a trust-region Newton method with the exact Hessian (the closed forms of
-`jflex._ltr_derivatives`, one Kronecker factorisation per Lyapunov operator,
-checked against jax.hessian through `solve_lyapunov` in the tests; with the
-pole-magnitude barrier, jax.hessian itself), in
+`jflex._ltr_derivatives`: one eigendecomposition of the closed loop per point,
+a Kronecker factorisation where that is not accurate; checked against
+jax.hessian through `solve_lyapunov` in the tests; with the pole-magnitude
+barrier, jax.hessian itself), in
 coordinates relative to the gains of each stage (the gains
 reach 1e4 to 1e7 at rho = 1e-6). Every trial point that violates the margin is
 rejected. The loop is driven from Python in compiled chunks of iterations
@@ -57,7 +58,7 @@ from ._compensator import (
     moerder_calise_gain,
 )
 from ._linalg import solve_lyapunov, spectral_abscissa
-from ._ltr_derivatives import cost_derivatives, log_trace_derivatives
+from ._ltr_derivatives import derivatives, eigen_factor
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -128,24 +129,30 @@ def _autodiff_model(phi):
     return model
 
 
-def _phi_model(obj, formulation, margin, max_pole_magnitude):
+def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
     """model(G, mu) -> (phi, grad, Hessian) of `_phi`, the same function (inf where infeasible).
 
     Without the pole-magnitude barrier the derivatives are the closed forms of
-    `jflex._ltr_derivatives` (two Kronecker factorisations per point); with it,
-    ``jax.hessian`` through `solve_lyapunov`.
+    `jflex._ltr_derivatives`: one eigendecomposition of the closed loop serves
+    the feasibility test, J and the barrier (``solver``, see
+    `jflex._ltr_derivatives.derivatives`); with it, ``jax.hessian`` through
+    `solve_lyapunov`.
     """
     if max_pole_magnitude is not None:
         return _autodiff_model(lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude))
+    terms = (("cost", margin),) if formulation == "shifted" else (("cost", 0.0), ("log_trace", margin))
 
     def model(G, mu):
-        ok = _feasible(obj, G, margin, None)
-        Gs = jnp.where(ok, G, obj.G_safe)
+        factor = eigen_factor(closed_loop(obj.problem, G))
+        ok = (jnp.max(factor.lam.real) < -margin) & jnp.all(jnp.isfinite(G))
+        # Infeasible points are mapped to the feasible G_safe before the solves (no NaN); their value is inf.
+        Gs, factor = jax.lax.cond(ok, lambda: (G, factor),
+                                  lambda: (obj.G_safe, eigen_factor(closed_loop(obj.problem, obj.G_safe))))
+        parts = derivatives(obj.problem, Gs, terms, solver=solver, factor=factor)
         if formulation == "shifted":
-            f, g, H = cost_derivatives(obj.problem, Gs, shift=margin)
+            f, g, H = parts[0]
         else:
-            J, gJ, HJ = cost_derivatives(obj.problem, Gs)
-            b, gb, Hb = log_trace_derivatives(obj.problem, Gs, shift=margin)
+            (J, gJ, HJ), (b, gb, Hb) = parts
             f, g, H = J + mu * b, gJ + mu * gb, HJ + mu * Hb
         return jnp.where(ok & jnp.isfinite(f) & (f > 0), f, jnp.inf), g, H
 
@@ -385,9 +392,11 @@ def _stabilise_model(problems, c):
     """model of sum_i log trace X_c,i, (A_c,i(G) - c I) X + X (.)^T + I = 0: finite iff every alpha_i < c (mu unused)."""
 
     def one(problem, G, _mu):
-        ok = jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))) < c
-        # At an infeasible trial point the derivatives are never used (its value is inf: rejected).
-        b, g, H = log_trace_derivatives(problem, G, shift=-c)
+        factor = eigen_factor(closed_loop(problem, G))
+        ok = jnp.max(factor.lam.real) < c
+        # At an infeasible trial point the derivatives are never used (its value is inf: rejected), and the
+        # eigen-basis result is taken as it is (no Kronecker fallback there).
+        (b, g, H), = derivatives(problem, G, (("log_trace", -c),), factor=factor, skip_fallback=~ok)
         return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
 
     return _sum_models([functools.partial(one, p) for p in problems])
@@ -734,22 +743,43 @@ def moerder_calise_fixed_point_test(problem: LTRProblem, G: Float[ArrayLike, "p 
 CONTINUATION_STAGE_ITERATIONS = 200
 
 
-def _continuation_rhos(problem, method, rho_continuation, *, default):
+def _continuation_rhos(problem, method, rho_continuation):
     """The control weights of the intermediate continuation stages (the problem's own rho excluded)."""
-    if rho_continuation is None:
-        rho_continuation = default and method == "barrier-newton"
     if rho_continuation is False:
         return ()
     if method != "barrier-newton":
         raise ValueError(f"rho_continuation is implemented for method 'barrier-newton' only, not {method!r}")
     rho = float(problem.rho)
-    if rho_continuation is True:
+    if isinstance(rho_continuation, str) and rho_continuation != "both":
+        raise ValueError(f"rho_continuation must be a bool, 'both' or a tuple of rho values, got {rho_continuation!r}")
+    if rho_continuation is True or rho_continuation == "both":
         rhos = [10.0**k for k in range(0, int(np.floor(np.log10(rho))) - 1, -1)]
     else:
         rhos = [float(r) for r in rho_continuation]
         if any(not np.isfinite(r) or r <= 0 for r in rhos) or any(a <= b for a, b in zip(rhos, rhos[1:])):
             raise ValueError(f"rho_continuation must be positive and strictly decreasing, got {rho_continuation!r}")
     return tuple(r for r in rhos if r > rho * (1 + 1e-12))
+
+
+def _continued_barrier_newton(problem, G0, rhos, formulation, margin, max_pole_magnitude, options, on_chunk):
+    """Barrier Newton at the control weights ``rhos`` (each warm-starting the next), then at the problem's rho.
+
+    Returns:
+        (G, iterations, notes, history) of the last run; history["continuation"] lists the stages.
+    """
+    stages, iterations = [], 0
+    for rho in rhos:
+        stage_problem = ltr_problem(problem.A, problem.B, problem.C, problem.K_full, problem.structure.obs_indices, rho)
+        stage_options = {**options, "max_iterations": min(options.get("max_iterations", 10**9),
+                                                           CONTINUATION_STAGE_ITERATIONS)}
+        G0, its, _, _ = _run_barrier_newton(_Objective(stage_problem, jnp.asarray(G0)), G0, formulation, margin,
+                                            max_pole_magnitude, stage_options, on_chunk)
+        iterations += its
+        stages.append(dict(rho=float(rho), cost=float(ltr_cost(stage_problem, G0, check=False)), iterations=its))
+    notes = ["rho continuation " + ", ".join(f"{s['rho']:g} (J {s['cost']:.4g})" for s in stages)] if rhos else []
+    G, its, more, history = _run_barrier_newton(_Objective(problem, jnp.asarray(G0)), G0, formulation, margin,
+                                                max_pole_magnitude, options, on_chunk)
+    return G, iterations + its, notes + more, dict(history, continuation=stages)
 
 
 def design_compensator(
@@ -787,13 +817,16 @@ def design_compensator(
         rho_continuation: solve the problem first for larger control weights
             and warm-start each from the last (barrier-newton only): a tuple of
             rho values (decreasing, each above the problem's rho), True for
-            1, 1e-1, ... (decades down to the problem's rho), False for none.
-            Default (None): True when G0 is None and the method is
-            barrier-newton, False otherwise. At rho >= 0.1 the problem is well
-            conditioned and solved to its KKT tolerance; following the valley
-            down to rho = 1e-6 ends at a lower J than starting at 1e-6 (paper
-            problem (2, 2): 16.1 against 23.5 in a 300-iteration test).
-            Each stage runs at most ``CONTINUATION_STAGE_ITERATIONS``.
+            1, 1e-1, ... (decades down to the problem's rho), False for none,
+            or "both": one run without and one with the decades from the same
+            start, keeping the lower J (both costs in ``message`` and
+            ``history["runs"]``). Default (None): "both" when G0 is None and
+            the method is barrier-newton, False otherwise. The two runs end in
+            different valleys (paper problem (2, 2), 16 starts: without, J 14.5
+            from 10 starts and 23-25 from the other 6, from the default start
+            23.5; with, 16.0 from every start) and the run without reaches a
+            given cost about 6x sooner (`benchmarks/bench_optimisers.py`).
+            Each continuation stage runs at most ``CONTINUATION_STAGE_ITERATIONS``.
         record_iterates: barrier-newton only: keep every iterate, as
             ``history["iterates"]``, a list of (seconds since the call began, G)
             (for time-to-target benchmarks; the costs are not evaluated during
@@ -816,7 +849,9 @@ def design_compensator(
         raise ValueError(f"formulation must be one of {FORMULATIONS}, got {formulation!r}")
     if not margin >= 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
-    rhos = _continuation_rhos(problem, method, rho_continuation, default=G0 is None)
+    if rho_continuation is None:
+        rho_continuation = "both" if G0 is None and method == "barrier-newton" else False
+    rhos = _continuation_rhos(problem, method, rho_continuation)
     if record_iterates and method != "barrier-newton":
         raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
     notes = []
@@ -847,23 +882,18 @@ def design_compensator(
 
     on_chunk = record if record_iterates else None
     if method == "barrier-newton":
-        stages, iterations = [], 0
-        for rho in rhos:
-            stage_problem = ltr_problem(problem.A, problem.B, problem.C, problem.K_full, problem.structure.obs_indices,
-                                        rho)
-            stage_options = {**options, "max_iterations": min(options.get("max_iterations", 10**9),
-                                                               CONTINUATION_STAGE_ITERATIONS)}
-            G0, its, _, _ = _run_barrier_newton(_Objective(stage_problem, jnp.asarray(G0)), G0, formulation, margin,
-                                                max_pole_magnitude, stage_options, on_chunk)
-            iterations += its
-            stages.append(dict(rho=float(rho), cost=float(ltr_cost(stage_problem, G0, check=False)), iterations=its))
-        if rhos:
-            notes.append("rho continuation " + ", ".join(f"{s['rho']:g} (J {s['cost']:.4g})" for s in stages))
-            obj = _Objective(problem, jnp.asarray(G0))
-        G, its, more, history = _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options,
-                                                    on_chunk)
-        iterations += its
-        history = dict(history, continuation=stages)
+        plans = [(), rhos] if isinstance(rho_continuation, str) and rhos else [rhos]
+        runs = [_continued_barrier_newton(problem, G0, plan, formulation, margin, max_pole_magnitude, options,
+                                          on_chunk) for plan in plans]
+        costs = [float(ltr_cost(problem, run[0], check=False)) for run in runs]
+        best = int(np.argmin(np.nan_to_num(costs, nan=np.inf)))
+        G, _, more, history = runs[best]
+        iterations = sum(run[1] for run in runs)
+        if len(runs) > 1:
+            notes.append(f"best of two runs from the same start: without rho continuation J {costs[0]:.6g}, "
+                         f"with it J {costs[1]:.6g}; kept the {'first' if best == 0 else 'second'}")
+            history = dict(history, runs=[dict(rho_continuation=bool(plan), cost=c, iterations=run[1])
+                                          for plan, c, run in zip(plans, costs, runs)])
         if record_iterates:
             history["iterates"] = iterates
         notes.extend(more)

@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 from jflex._compensator import ltr_cost
-from jflex._ltr_derivatives import cost_derivatives, log_trace_derivatives
+import jflex._ltr_derivatives as ltr_derivatives
+from jflex._ltr_derivatives import (
+    _eig_condition,
+    _eig_solve,
+    cost_derivatives,
+    derivatives,
+    eigen_factor,
+    log_trace_derivatives,
+)
 from jflex._optimise import _autodiff_model, _barrier, _Objective, _phi, _phi_model
 
 from test_compensator import paper_problem_and_start
@@ -28,21 +36,26 @@ def _rel(a, b):
     return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
 
 
+SOLVERS = ["eig", "kron"]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("shift", [0.0, MARGIN])
-def test_cost_derivatives_equal_autodiff(problem_and_start, shift):
+def test_cost_derivatives_equal_autodiff(problem_and_start, shift, solver):
     problem, G = problem_and_start
-    J, g, H = jax.jit(lambda G: cost_derivatives(problem, G, shift=shift))(G)
+    J, g, H = jax.jit(lambda G: cost_derivatives(problem, G, shift=shift, solver=solver))(G)
     f = lambda G: ltr_cost(problem, G, shift=shift, check=False)  # noqa: E731
     assert abs(float(J) - float(f(G))) <= 1e-12 * float(f(G))
     assert _rel(g, jax.grad(f)(G)) < 1e-10
     assert _rel(H, jax.hessian(f)(G).reshape(G.size, G.size)) < 1e-10
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("shift", [MARGIN, -0.5])
-def test_log_trace_derivatives_equal_autodiff(problem_and_start, shift):
+def test_log_trace_derivatives_equal_autodiff(problem_and_start, shift, solver):
     # shift = margin: the interior-point barrier; shift = -c: the stabilising start's function.
     problem, G = problem_and_start
-    b, g, H = jax.jit(lambda G: log_trace_derivatives(problem, G, shift=shift))(G)
+    b, g, H = jax.jit(lambda G: log_trace_derivatives(problem, G, shift=shift, solver=solver))(G)
     f = lambda G: _barrier(problem, G, shift, None)  # noqa: E731
     assert abs(float(b) - float(f(G))) <= 1e-12 * abs(float(f(G)))
     assert _rel(g, jax.grad(f)(G)) < 1e-10
@@ -61,3 +74,44 @@ def test_phi_model_equals_autodiff_of_phi(problem_and_start, formulation):
         assert _rel(a, b) < 1e-10
     # A gain that destabilises the loop (10x the start, sign flipped) has phi = inf.
     assert not np.isfinite(float(closed(-10.0 * G, mu)[0]))
+
+
+def test_eig_solve_residual_and_condition():
+    # A random stable 12 x 12 loop: both equations solved to rounding (relative residual ~ 1e-16).
+    rng = np.random.default_rng(3)
+    M = rng.normal(size=(12, 12))
+    A = jnp.asarray(M - (np.max(np.linalg.eigvals(M).real) + 0.5) * np.eye(12))
+    Q = jnp.asarray(rng.normal(size=(12, 12)))
+    Q = Q @ Q.T
+    factor = eigen_factor(A)
+    for transpose in (False, True):
+        X, r = _eig_solve(factor, Q, shift=0.1, transpose=transpose)
+        As = (A + 0.1 * jnp.eye(12)).T if transpose else A + 0.1 * jnp.eye(12)
+        assert float(r) < 1e-14
+        assert float(jnp.max(jnp.abs(As @ X + X @ As.T + Q))) < 1e-12 * float(jnp.max(jnp.abs(Q)))
+    # A nearly defective matrix (a Jordan block split by 1e-12): the eigenvector matrix has a
+    # condition number of about 1 / 1e-12, above the limit at which "auto" falls back to Kronecker.
+    J = jnp.asarray([[-1.0, 1.0], [0.0, -1.0 - 1e-12]])
+    assert float(_eig_condition(eigen_factor(J))) > ltr_derivatives.EIGENVECTOR_CONDITION_LIMIT
+
+
+def test_auto_solver_falls_back_to_kronecker(problem_and_start, monkeypatch):
+    # An eigen-basis cost term made wrong (doubled) and flagged inaccurate (residual 1): "auto"
+    # must return the Kronecker numbers, "eig" the wrong ones.
+    problem, G = problem_and_start
+    terms = (("cost", 0.0), ("log_trace", MARGIN))
+    kron = derivatives(problem, G, terms, solver="kron")
+    real_cost_eig = ltr_derivatives._cost_eig
+
+    def wrong_cost_eig(*args):
+        values, _ = real_cost_eig(*args)
+        return tuple(2.0 * v for v in values), jnp.asarray(1.0)
+
+    monkeypatch.setattr(ltr_derivatives, "_cost_eig", wrong_cost_eig)
+    auto = derivatives(problem, G, terms, solver="auto")
+    eig = derivatives(problem, G, terms, solver="eig")
+    for a, b, e in zip(*(jax.tree_util.tree_leaves(x) for x in (auto, kron, eig))):
+        assert _rel(a, b) < 1e-10
+    assert abs(float(eig[0][0]) / float(kron[0][0]) - 2.0) < 1e-10
+    with pytest.raises(ValueError, match="solver must be one of"):
+        derivatives(problem, G, terms, solver="schur")

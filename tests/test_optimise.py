@@ -153,17 +153,33 @@ def test_rho1_design_reaches_kkt_and_is_a_moerder_calise_fixed_point(rho1_proble
 def test_rho_continuation_schedule_and_errors(paper_problem):
     from jflex._optimise import _continuation_rhos
 
-    # Decades from 1 down to (excluding) the problem's rho = 1e-6.
-    assert _continuation_rhos(paper_problem, "barrier-newton", True, default=False) == (1.0, 0.1, 0.01, 1e-3, 1e-4,
-                                                                                          1e-5)
-    assert _continuation_rhos(paper_problem, "barrier-newton", None, default=True) == _continuation_rhos(
-        paper_problem, "barrier-newton", True, default=False)
-    assert _continuation_rhos(paper_problem, "barrier-newton", None, default=False) == ()
-    assert _continuation_rhos(paper_problem, "barrier-newton", (1e-2, 1e-7), default=False) == (1e-2,)
+    # Decades from 1 down to (excluding) the problem's rho = 1e-6, for True and for "both".
+    decades = (1.0, 0.1, 0.01, 1e-3, 1e-4, 1e-5)
+    assert _continuation_rhos(paper_problem, "barrier-newton", True) == decades
+    assert _continuation_rhos(paper_problem, "barrier-newton", "both") == decades
+    assert _continuation_rhos(paper_problem, "barrier-newton", False) == ()
+    assert _continuation_rhos(paper_problem, "barrier-newton", (1e-2, 1e-7)) == (1e-2,)
     with pytest.raises(ValueError, match="decreasing"):
-        _continuation_rhos(paper_problem, "barrier-newton", (1e-3, 1e-2), default=False)
+        _continuation_rhos(paper_problem, "barrier-newton", (1e-3, 1e-2))
+    with pytest.raises(ValueError, match="'both'"):
+        _continuation_rhos(paper_problem, "barrier-newton", "always")
     with pytest.raises(ValueError, match="barrier-newton"):
         design_compensator(paper_problem, "adam", np.zeros((4, 6)) + 1.0, rho_continuation=True)
+
+
+def test_both_plans_keep_the_lower_cost(paper_problem, start):
+    # "both" (the default without G0) runs without and with the continuation from the same start and
+    # keeps the lower J; each run is checked against its own single-plan call (same start, budget).
+    budget = dict(max_iterations=40, max_inner=20)
+    both = design_compensator(paper_problem, None, start, rho_continuation="both", **budget)
+    runs = both.history["runs"]
+    assert [r["rho_continuation"] for r in runs] == [False, True]
+    alone = [design_compensator(paper_problem, None, start, rho_continuation=plan, **budget) for plan in (False, True)]
+    for run, single in zip(runs, alone):
+        assert abs(run["cost"] - single.cost) <= 1e-9 * single.cost
+    assert both.cost == pytest.approx(min(r.cost for r in alone), rel=1e-9)
+    assert both.iterations == sum(r.iterations for r in alone)
+    assert "best of two runs" in both.message
 
 
 def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_problem, start):
@@ -209,17 +225,22 @@ def test_chunked_host_loop_equals_while_loop(paper_problem, start):
     # The host-driven loop (compiled chunks of 32 iterations) and the lax.while_loop run the same body:
     # 75 iterations with 10 inner iterations per barrier stage cross two chunk boundaries and several
     # changes of mu, and must give the same iterate, cost, iteration and stage counts (same operations
-    # in two compiled programs: equal to rounding).
+    # in two compiled programs: equal to rounding). The Kronecker solver is used because its two
+    # programs round alike; with the eigen basis the rounding of the two programs differs (1e-16 at
+    # 10 iterations) and 75 iterations amplify it to 1e-11..1e-8, which is not the loop logic under test.
     import jax.numpy as jnp
 
     from jflex._optimise import _barrier_newton_host, _barrier_newton_run, _Objective, _phi_model
 
+    def make_model(*args):
+        return _phi_model(*args, solver="kron")
+
     obj = _Objective(paper_problem, start)
     mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
     opts = dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=10, max_stages=200)
-    host = _barrier_newton_host(_phi_model, (obj, "margin", MARGIN, None), start, mu0,
+    host = _barrier_newton_host(make_model, (obj, "margin", MARGIN, None), start, mu0,
                                 tuple(sorted(opts.items())) + (("max_iterations", jnp.asarray(75)),))
-    loop = jax.jit(lambda G0, mu0: _barrier_newton_run(_phi_model(obj, "margin", MARGIN, None), G0, mu0,
+    loop = jax.jit(lambda G0, mu0: _barrier_newton_run(make_model(obj, "margin", MARGIN, None), G0, mu0,
                                                        max_iterations=75, **opts))(start, mu0)
     assert int(host.iterations) == int(loop.iterations) == 75
     assert int(host.stage) == int(loop.stage) >= 7
