@@ -1,6 +1,7 @@
 """Compensator optimisers on the paper problem from the same 16 stabilising starts (issue 5, Speed).
 
-jflex methods (barrier-newton, the default; optax L-BFGS; optax Adam;
+jflex methods (barrier-newton: the default, which keeps the best of the runs of
+`jflex._optimise.DEFAULT_PORTFOLIO`, and each of those runs alone; optax L-BFGS; optax Adam;
 Moerder-Calise), each run start by start through `design_compensator`, against a
 plain scipy reference: BFGS with scipy.linalg.solve_continuous_lyapunov and
 the analytic gradients of eq. (22c) and of the barrier, on the same barrier
@@ -282,8 +283,10 @@ def main():
     q = args.quick
     newton = dict(max_iterations=200, max_inner=20) if q else dict(max_iterations=1500, max_inner=60)
     methods = {
-        "barrier-newton + rho continuation (default)": dict(newton, rho_continuation=True),
+        "barrier-newton (default: best of the portfolio)": dict(newton, rho_continuation="portfolio"),
+        "barrier-newton + rho continuation": dict(newton, rho_continuation=True),
         "barrier-newton": newton,
+        "barrier-newton, mu0 1e-2 J0": dict(newton, mu0=1e-2),
         "lbfgs": dict(steps_per_stage=20 if q else 100),
         "adam": dict(steps_per_stage=50 if q else 500),
         "moerder-calise": dict(max_iterations=50 if q else 500),
@@ -302,8 +305,9 @@ def main():
                      f"CPU, one thread{' (quick budgets)' if q else ''}. " + CAPTION_NOTES)
     if args.random:
         per_start, info = [], []
-        subset = {k: methods[k] for k in ("barrier-newton + rho continuation (default)", "barrier-newton",
-                                          "moerder-calise")}
+        subset = {k: methods[k] for k in ("barrier-newton (default: best of the portfolio)",
+                                          "barrier-newton + rho continuation", "barrier-newton",
+                                          "barrier-newton, mu0 1e-2 J0", "moerder-calise")}
         for k, (meta, plant) in enumerate(random_subsystems(args.random)):
             problem = ltr_problem(plant.A, plant.B, plant.C, full_state_design(plant).K, obs, 1e-6)
             G0, ok = stabilising_start(problem)

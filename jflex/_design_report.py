@@ -136,7 +136,7 @@ def paper_fast_design_section(system=None, quick: bool = False, *, bounded: bool
                   note="Moerder-Calise iteration from the same stabilising start (no rho continuation)")
         for bound in variants:
             design = design_compensator(problem, None, G0, margin=CANONICAL["margin"], max_pole_magnitude=bound,
-                                        rho_continuation=True, **budget)
+                                        rho_continuation="portfolio", **budget)
             entry = compensator_entry(system, design, structure, mc=mc)
             if np.isfinite(design.cost):
                 entry["moerder_calise_fixed_point_change"] = moerder_calise_fixed_point_test(

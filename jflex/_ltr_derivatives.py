@@ -52,8 +52,9 @@ barrier with their gradients and Hessians in 0.32 ms by the eigen basis against
 2.7 ms by the Kronecker factorisations; they agree to 1e-11 relative or to the
 conditioning of the point (a closed-loop pair 3.5e-9 from the margin: the
 barrier's trace then has a relative condition of about 1e-6 for both solvers,
-checked against a 40-digit solve). The tests compare all three solvers with
-``jax.hessian`` through `solve_lyapunov`.
+checked against a 40-digit solve). The tests compare the solvers with
+``jax.hessian`` through `solve_lyapunov` ("eig" and "kron" directly, "auto" through the
+optimiser's model), and the switch of "auto" to the Kronecker path.
 """
 
 from __future__ import annotations
@@ -71,8 +72,10 @@ SOLVERS = ("auto", "eig", "kron")
 
 #: Relative residual above which ``solver="auto"`` falls back to the Kronecker solve.
 EIGEN_RESIDUAL_TOLERANCE = 1e-10
-#: Condition number of the eigenvector matrix above which ``solver="auto"`` falls back.
-EIGENVECTOR_CONDITION_LIMIT = 1e10
+#: Condition number of the eigenvector matrix above which ``solver="auto"`` falls back: the value
+#: and gradient come from refined solves (accurate to their residual), the Hessian's contractions
+#: are not refined and carry an error of about cond(V)^2 eps, 1e-2 relative at this limit.
+EIGENVECTOR_CONDITION_LIMIT = 1e7
 
 
 class EigenFactor(NamedTuple):
@@ -152,7 +155,7 @@ def _cost_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
     V, W = factor.V, factor.Vinv
     H = _pair_hessian(W @ B, W @ LCt, V.T @ U, V.T @ C.T, _inverse_sums(factor, shift))
     H = H + 2.0 * jnp.einsum("ai,jb->ijab", R, C @ LCt).reshape(p * q, p * q)
-    return (jnp.trace(Qt @ L), 2.0 * U.T @ LCt, H), jnp.maximum(rL, rS)
+    return (jnp.trace(Qt @ L), 2.0 * U.T @ LCt, 0.5 * (H + H.T)), jnp.maximum(rL, rS)
 
 
 def _log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, shift):

@@ -148,7 +148,7 @@ def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
         # Infeasible points are mapped to the feasible G_safe before the solves (no NaN); their value is inf.
         Gs, factor = jax.lax.cond(ok, lambda: (G, factor),
                                   lambda: (obj.G_safe, eigen_factor(closed_loop(obj.problem, obj.G_safe))))
-        parts = derivatives(obj.problem, Gs, terms, solver=solver, factor=factor)
+        parts = derivatives(obj.problem, Gs, terms, solver=solver, factor=factor, skip_fallback=~ok)
         if formulation == "shifted":
             f, g, H = parts[0]
         else:
@@ -586,8 +586,16 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
 # --------------------------------------------------------------------------- methods
 
 
-_BARRIER_DEFAULTS = dict(mu0=1e-2, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=40,
+_BARRIER_DEFAULTS = dict(mu0=1e-4, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=60,
                          max_iterations=1500, max_stages=200)
+
+#: The runs of the default ``rho_continuation="portfolio"``, each from the same start: (continuation, mu0).
+#: Measured on the paper problem (2, 2), 16 starts, and on the model's own q2 = 0 problem (1, 3):
+#: plain Newton at mu0 = 1e-4 J0 reaches a given cost first (14x scipy's time to its final J, median
+#: end J 16.0); at mu0 = 1e-2 J0 it ends lowest on the paper problem (J 14.50-15.04 from 9 of 16
+#: starts); the continuation at mu0 = 1e-4 J0 ends lowest on the model's own problem (30.9, against
+#: 33.9 and 65.7 for the two plain runs).
+DEFAULT_PORTFOLIO = ((False, 1e-4), (False, 1e-2), (True, 1e-4))
 
 
 def _barrier_options(options):
@@ -743,6 +751,31 @@ def moerder_calise_fixed_point_test(problem: LTRProblem, G: Float[ArrayLike, "p 
 CONTINUATION_STAGE_ITERATIONS = 200
 
 
+def _resolve_rho_continuation(rho_continuation, method, G0_given):
+    """The plan for ``rho_continuation=None``: "portfolio" without G0 for barrier-newton, else False."""
+    if rho_continuation is None:
+        return "portfolio" if method == "barrier-newton" and not G0_given else False
+    if isinstance(rho_continuation, str) and rho_continuation != "portfolio":
+        raise ValueError(
+            f"rho_continuation must be a bool, 'portfolio' or a tuple of rho values, got {rho_continuation!r}")
+    return rho_continuation
+
+
+def _portfolio_runs(rho_continuation, rhos, options):
+    """(continuation rhos, options) of each run: the `DEFAULT_PORTFOLIO` for "portfolio", else one run.
+
+    A ``mu0`` the caller gave replaces the portfolio's; runs that become identical are run once.
+    """
+    if not isinstance(rho_continuation, str):
+        return [(rhos, options)]
+    runs = []
+    for continued, mu0 in DEFAULT_PORTFOLIO:
+        run = (rhos if continued else (), {**options, "mu0": options.get("mu0", mu0)})
+        if run not in runs:
+            runs.append(run)
+    return runs
+
+
 def _continuation_rhos(problem, method, rho_continuation):
     """The control weights of the intermediate continuation stages (the problem's own rho excluded)."""
     if rho_continuation is False:
@@ -750,9 +783,7 @@ def _continuation_rhos(problem, method, rho_continuation):
     if method != "barrier-newton":
         raise ValueError(f"rho_continuation is implemented for method 'barrier-newton' only, not {method!r}")
     rho = float(problem.rho)
-    if isinstance(rho_continuation, str) and rho_continuation != "both":
-        raise ValueError(f"rho_continuation must be a bool, 'both' or a tuple of rho values, got {rho_continuation!r}")
-    if rho_continuation is True or rho_continuation == "both":
+    if rho_continuation is True or isinstance(rho_continuation, str):
         rhos = [10.0**k for k in range(0, int(np.floor(np.log10(rho))) - 1, -1)]
     else:
         rhos = [float(r) for r in rho_continuation]
@@ -765,7 +796,8 @@ def _continued_barrier_newton(problem, G0, rhos, formulation, margin, max_pole_m
     """Barrier Newton at the control weights ``rhos`` (each warm-starting the next), then at the problem's rho.
 
     Returns:
-        (G, iterations, notes, history) of the last run; history["continuation"] lists the stages.
+        (G, iterations of all stages, notes, history of the last run with history["continuation"]
+        listing the stages).
     """
     stages, iterations = [], 0
     for rho in rhos:
@@ -791,7 +823,7 @@ def design_compensator(
     margin: float = 0.01,
     max_pole_magnitude: float | None = None,
     tol: float = KKT_TOLERANCE,
-    rho_continuation: bool | tuple[float, ...] | None = None,
+    rho_continuation: bool | str | tuple[float, ...] | None = None,
     record_iterates: bool = False,
     **options,
 ) -> CompensatorDesign:
@@ -818,14 +850,18 @@ def design_compensator(
             and warm-start each from the last (barrier-newton only): a tuple of
             rho values (decreasing, each above the problem's rho), True for
             1, 1e-1, ... (decades down to the problem's rho), False for none,
-            or "both": one run without and one with the decades from the same
-            start, keeping the lower J (both costs in ``message`` and
-            ``history["runs"]``). Default (None): "both" when G0 is None and
-            the method is barrier-newton, False otherwise. The two runs end in
-            different valleys (paper problem (2, 2), 16 starts: without, J 14.5
-            from 10 starts and 23-25 from the other 6, from the default start
-            23.5; with, 16.0 from every start) and the run without reaches a
-            given cost about 6x sooner (`benchmarks/bench_optimisers.py`).
+            or "portfolio": the runs of `DEFAULT_PORTFOLIO` from the same start
+            (plain Newton at mu0 = 1e-4 J0 and at 1e-2 J0, the decades at
+            1e-4 J0), keeping the lowest J (every run's cost in ``message``
+            and ``history["runs"]``). Default (None): "portfolio" when G0 is
+            None and the method is barrier-newton, False otherwise. The runs
+            end in different valleys (paper problem (2, 2), 16 starts: plain
+            at 1e-2 J0 reaches J 14.50-15.04 from 9 of them, the continuation
+            about 16.0 from 15) and plain Newton at 1e-4 J0 reaches a given
+            cost first (`benchmarks/bench_optimisers.py`). With "portfolio",
+            ``max_iterations`` applies to each run, ``iterations`` is their
+            sum and the recorded iterates are those of all runs in order (the
+            last one is the returned G only if the last run won).
             Each continuation stage runs at most ``CONTINUATION_STAGE_ITERATIONS``.
         record_iterates: barrier-newton only: keep every iterate, as
             ``history["iterates"]``, a list of (seconds since the call began, G)
@@ -849,8 +885,7 @@ def design_compensator(
         raise ValueError(f"formulation must be one of {FORMULATIONS}, got {formulation!r}")
     if not margin >= 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
-    if rho_continuation is None:
-        rho_continuation = "both" if G0 is None and method == "barrier-newton" else False
+    rho_continuation = _resolve_rho_continuation(rho_continuation, method, G0 is not None)
     rhos = _continuation_rhos(problem, method, rho_continuation)
     if record_iterates and method != "barrier-newton":
         raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
@@ -882,18 +917,25 @@ def design_compensator(
 
     on_chunk = record if record_iterates else None
     if method == "barrier-newton":
-        plans = [(), rhos] if isinstance(rho_continuation, str) and rhos else [rhos]
-        runs = [_continued_barrier_newton(problem, G0, plan, formulation, margin, max_pole_magnitude, options,
-                                          on_chunk) for plan in plans]
-        costs = [float(ltr_cost(problem, run[0], check=False)) for run in runs]
+        plans = _portfolio_runs(rho_continuation, rhos, options)
+        runs = [_continued_barrier_newton(problem, G0, plan, formulation, margin, max_pole_magnitude, run_options,
+                                          on_chunk) for plan, run_options in plans]
+        # The runs are compared on the objective they minimise (J of the shifted loop for "shifted").
+        shift = margin if formulation == "shifted" else 0.0
+        costs = [float(ltr_cost(problem, run[0], shift=shift, check=False)) for run in runs]
         best = int(np.argmin(np.nan_to_num(costs, nan=np.inf)))
         G, _, more, history = runs[best]
         iterations = sum(run[1] for run in runs)
         if len(runs) > 1:
-            notes.append(f"best of two runs from the same start: without rho continuation J {costs[0]:.6g}, "
-                         f"with it J {costs[1]:.6g}; kept the {'first' if best == 0 else 'second'}")
-            history = dict(history, runs=[dict(rho_continuation=bool(plan), cost=c, iterations=run[1])
-                                          for plan, c, run in zip(plans, costs, runs)])
+            word = "J of the shifted loop" if formulation == "shifted" else "J"
+            described = [("with" if plan else "without") + f" rho continuation, mu0 {run_options['mu0']:g} J0"
+                         for plan, run_options in plans]
+            notes.append(f"best of {len(runs)} runs from the same start: "
+                         + "; ".join(f"{d}: {word} {c:.6g}" for d, c in zip(described, costs))
+                         + f"; kept run {best + 1}")
+            history = dict(history, runs=[dict(rho_continuation=bool(plan), mu0=float(run_options["mu0"]), cost=c,
+                                               iterations=run[1])
+                                          for (plan, run_options), c, run in zip(plans, costs, runs)], best_run=best)
         if record_iterates:
             history["iterates"] = iterates
         notes.extend(more)

@@ -110,8 +110,23 @@ def test_auto_solver_falls_back_to_kronecker(problem_and_start, monkeypatch):
     monkeypatch.setattr(ltr_derivatives, "_cost_eig", wrong_cost_eig)
     auto = derivatives(problem, G, terms, solver="auto")
     eig = derivatives(problem, G, terms, solver="eig")
-    for a, b, e in zip(*(jax.tree_util.tree_leaves(x) for x in (auto, kron, eig))):
+    for a, b in zip(jax.tree_util.tree_leaves(auto), jax.tree_util.tree_leaves(kron)):
         assert _rel(a, b) < 1e-10
     assert abs(float(eig[0][0]) / float(kron[0][0]) - 2.0) < 1e-10
     with pytest.raises(ValueError, match="solver must be one of"):
         derivatives(problem, G, terms, solver="schur")
+
+
+def test_stabilising_function_near_zero_gain(problem_and_start):
+    # Next to G = 0 the augmented loop is nearly defective (P0 is nilpotent, the plant undamped): the
+    # eigen basis is ill-conditioned there, and "auto" must still give the derivatives of the
+    # stabilising start's function log trace X_c (c = 0.05 above the abscissa) to 1e-8 relative.
+    problem, G = problem_and_start
+    G_small = 1e-3 * G
+    factor = eigen_factor(problem.A_aug - problem.B_aug @ G_small @ problem.C_aug)
+    c = float(jnp.max(factor.lam.real)) + 0.05
+    b, g, H = jax.jit(lambda G: log_trace_derivatives(problem, G, shift=-c))(G_small)
+    f = lambda G: _barrier(problem, G, -c, None)  # noqa: E731
+    assert abs(float(b) - float(f(G_small))) <= 1e-10 * abs(float(f(G_small)))
+    assert _rel(g, jax.grad(f)(G_small)) < 1e-8
+    assert _rel(H, jax.hessian(f)(G_small).reshape(G.size, G.size)) < 1e-8

@@ -151,35 +151,47 @@ def test_rho1_design_reaches_kkt_and_is_a_moerder_calise_fixed_point(rho1_proble
 
 
 def test_rho_continuation_schedule_and_errors(paper_problem):
-    from jflex._optimise import _continuation_rhos
+    from jflex._optimise import _continuation_rhos, _resolve_rho_continuation
 
-    # Decades from 1 down to (excluding) the problem's rho = 1e-6, for True and for "both".
+    # Decades from 1 down to (excluding) the problem's rho = 1e-6, for True and for "portfolio".
     decades = (1.0, 0.1, 0.01, 1e-3, 1e-4, 1e-5)
     assert _continuation_rhos(paper_problem, "barrier-newton", True) == decades
-    assert _continuation_rhos(paper_problem, "barrier-newton", "both") == decades
+    assert _continuation_rhos(paper_problem, "barrier-newton", "portfolio") == decades
     assert _continuation_rhos(paper_problem, "barrier-newton", False) == ()
     assert _continuation_rhos(paper_problem, "barrier-newton", (1e-2, 1e-7)) == (1e-2,)
     with pytest.raises(ValueError, match="decreasing"):
         _continuation_rhos(paper_problem, "barrier-newton", (1e-3, 1e-2))
-    with pytest.raises(ValueError, match="'both'"):
-        _continuation_rhos(paper_problem, "barrier-newton", "always")
+    assert _continuation_rhos(paper_problem, "barrier-newton", np.array([1e-2, 1e-7])) == (1e-2,)
+    # The default (None): the portfolio without G0, no continuation from a given G0 or for another method.
+    assert _resolve_rho_continuation(None, "barrier-newton", False) == "portfolio"
+    assert _resolve_rho_continuation(None, "barrier-newton", True) is False
+    assert _resolve_rho_continuation(None, "adam", False) is False
+    with pytest.raises(ValueError, match="'portfolio'"):
+        _resolve_rho_continuation("always", "barrier-newton", False)
     with pytest.raises(ValueError, match="barrier-newton"):
         design_compensator(paper_problem, "adam", np.zeros((4, 6)) + 1.0, rho_continuation=True)
 
 
-def test_both_plans_keep_the_lower_cost(paper_problem, start):
-    # "both" (the default without G0) runs without and with the continuation from the same start and
-    # keeps the lower J; each run is checked against its own single-plan call (same start, budget).
+def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
+    # "portfolio" (the default without G0) runs the DEFAULT_PORTFOLIO from the same start and keeps
+    # the lowest J; each run is checked against its own single-run call (same start, budget, mu0).
+    from jflex._optimise import DEFAULT_PORTFOLIO
+
     budget = dict(max_iterations=40, max_inner=20)
-    both = design_compensator(paper_problem, None, start, rho_continuation="both", **budget)
-    runs = both.history["runs"]
-    assert [r["rho_continuation"] for r in runs] == [False, True]
-    alone = [design_compensator(paper_problem, None, start, rho_continuation=plan, **budget) for plan in (False, True)]
+    best = design_compensator(paper_problem, None, start, rho_continuation="portfolio", **budget)
+    runs = best.history["runs"]
+    assert [(r["rho_continuation"], r["mu0"]) for r in runs] == list(DEFAULT_PORTFOLIO)
+    alone = [design_compensator(paper_problem, None, start, rho_continuation=continued, mu0=mu0, **budget)
+             for continued, mu0 in DEFAULT_PORTFOLIO]
     for run, single in zip(runs, alone):
         assert abs(run["cost"] - single.cost) <= 1e-9 * single.cost
-    assert both.cost == pytest.approx(min(r.cost for r in alone), rel=1e-9)
-    assert both.iterations == sum(r.iterations for r in alone)
-    assert "best of two runs" in both.message
+    assert best.cost == pytest.approx(min(r.cost for r in alone), rel=1e-9)
+    assert best.iterations == sum(r.iterations for r in alone)
+    assert f"best of {len(DEFAULT_PORTFOLIO)} runs" in best.message
+    # A mu0 given by the caller replaces the portfolio's: the two plain runs become one.
+    from jflex._optimise import _portfolio_runs
+
+    assert len(_portfolio_runs("portfolio", (1.0,), dict(mu0=1e-3))) == 2
 
 
 def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_problem, start):
