@@ -286,7 +286,7 @@ def main():
         "barrier-newton (default: best of the portfolio)": dict(newton, rho_continuation="portfolio"),
         "barrier-newton + rho continuation": dict(newton, rho_continuation=True),
         "barrier-newton": newton,
-        "barrier-newton, mu0 1e-2 J0": dict(newton, mu0=1e-2),
+        "barrier-newton at mu0 1e-2 J0": dict(newton, mu0=1e-2),
         "lbfgs": dict(steps_per_stage=20 if q else 100),
         "adam": dict(steps_per_stage=50 if q else 500),
         "moerder-calise": dict(max_iterations=50 if q else 500),
@@ -307,7 +307,7 @@ def main():
         per_start, info = [], []
         subset = {k: methods[k] for k in ("barrier-newton (default: best of the portfolio)",
                                           "barrier-newton + rho continuation", "barrier-newton",
-                                          "barrier-newton, mu0 1e-2 J0", "moerder-calise")}
+                                          "barrier-newton at mu0 1e-2 J0", "moerder-calise")}
         for k, (meta, plant) in enumerate(random_subsystems(args.random)):
             problem = ltr_problem(plant.A, plant.B, plant.C, full_state_design(plant).K, obs, 1e-6)
             G0, ok = stabilising_start(problem)

@@ -590,11 +590,11 @@ _BARRIER_DEFAULTS = dict(mu0=1e-4, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9
                          max_iterations=1500, max_stages=200)
 
 #: The runs of the default ``rho_continuation="portfolio"``, each from the same start: (continuation, mu0).
-#: Measured on the paper problem (2, 2), 16 starts, and on the model's own q2 = 0 problem (1, 3):
-#: plain Newton at mu0 = 1e-4 J0 reaches a given cost first (14x scipy's time to its final J, median
-#: end J 16.0); at mu0 = 1e-2 J0 it ends lowest on the paper problem (J 14.50-15.04 from 9 of 16
-#: starts); the continuation at mu0 = 1e-4 J0 ends lowest on the model's own problem (30.9, against
-#: 33.9 and 65.7 for the two plain runs).
+#: Measured on the paper problem (2, 2), 16 starts (`benchmarks/bench_optimisers.py`), and on the
+#: model's own q2 = 0 problem (1, 3): plain Newton at mu0 = 1e-4 J0 reaches a given cost first
+#: (scipy's final J 15.5x sooner than scipy, median end J 16.0); at mu0 = 1e-2 J0 it ends lowest on
+#: the paper problem (J 14.50-15.07 from 9 of 16 starts); the continuation at mu0 = 1e-4 J0 ends
+#: lowest on the model's own problem (30.9, against 33.9 and 65.7 for the two plain runs).
 DEFAULT_PORTFOLIO = ((False, 1e-4), (False, 1e-2), (True, 1e-4))
 
 
@@ -856,8 +856,8 @@ def design_compensator(
             and ``history["runs"]``). Default (None): "portfolio" when G0 is
             None and the method is barrier-newton, False otherwise. The runs
             end in different valleys (paper problem (2, 2), 16 starts: plain
-            at 1e-2 J0 reaches J 14.50-15.04 from 9 of them, the continuation
-            about 16.0 from 15) and plain Newton at 1e-4 J0 reaches a given
+            at 1e-2 J0 reaches J 14.50-15.07 from 9 of them, the continuation
+            15.5-16.3 from 13) and plain Newton at 1e-4 J0 reaches a given
             cost first (`benchmarks/bench_optimisers.py`). With "portfolio",
             ``max_iterations`` applies to each run, ``iterations`` is their
             sum and the recorded iterates are those of all runs in order (the
