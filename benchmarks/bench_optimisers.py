@@ -285,6 +285,7 @@ def main():
     methods = {
         "barrier-newton (default: best of the portfolio)": dict(newton, rho_continuation="portfolio"),
         "barrier-newton + rho continuation": dict(newton, rho_continuation=True),
+        "barrier-newton + rho continuation at mu0 1e-2 J0": dict(newton, rho_continuation=True, mu0=1e-2),
         "barrier-newton": newton,
         "barrier-newton at mu0 1e-2 J0": dict(newton, mu0=1e-2),
         "lbfgs": dict(steps_per_stage=20 if q else 100),
@@ -306,7 +307,8 @@ def main():
     if args.random:
         per_start, info = [], []
         subset = {k: methods[k] for k in ("barrier-newton (default: best of the portfolio)",
-                                          "barrier-newton + rho continuation", "barrier-newton",
+                                          "barrier-newton + rho continuation",
+                                          "barrier-newton + rho continuation at mu0 1e-2 J0", "barrier-newton",
                                           "barrier-newton at mu0 1e-2 J0", "moerder-calise")}
         for k, (meta, plant) in enumerate(random_subsystems(args.random)):
             problem = ltr_problem(plant.A, plant.B, plant.C, full_state_design(plant).K, obs, 1e-6)

@@ -589,13 +589,15 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
 _BARRIER_DEFAULTS = dict(mu0=1e-4, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=60,
                          max_iterations=1500, max_stages=200)
 
-#: The runs of the default ``rho_continuation="portfolio"``, each from the same start: (continuation, mu0).
-#: Measured on the paper problem (2, 2), 16 starts (`benchmarks/bench_optimisers.py`), and on the
-#: model's own q2 = 0 problem (1, 3): plain Newton at mu0 = 1e-4 J0 reaches a given cost first
-#: (scipy's final J 15.5x sooner than scipy, median end J 16.0); at mu0 = 1e-2 J0 it ends lowest on
-#: the paper problem (J 14.50-15.07 from 9 of 16 starts); the continuation at mu0 = 1e-4 J0 ends
-#: lowest on the model's own problem (30.9, against 33.9 and 65.7 for the two plain runs).
-DEFAULT_PORTFOLIO = ((False, 1e-4), (False, 1e-2), (True, 1e-4))
+#: The runs of the default ``rho_continuation="portfolio"``, each from the same start: (continuation, mu0),
+#: plain Newton at the problem's rho and the rho continuation, each at two barrier weights mu0 (times J0).
+#: No run is best everywhere (`benchmarks/bench_optimisers.py`; the model's own q2 = 0 problem (1, 3)):
+#: plain Newton at 1e-4 J0 reaches a given cost first (scipy's final J 15.5x sooner than scipy on the
+#: paper problem); plain at 1e-2 J0 ends lowest on the paper problem (2, 2) (J 14.50-15.07 from 9 of
+#: 16 starts); the continuation at 1e-4 J0 ends lowest on the model's own problem (30.9, against 48.7
+#: at 1e-2 J0 and 33.9 and 65.7 for the plain runs); at 1e-2 J0 it ends lowest on most of 20 random
+#: fast subsystems (median J 21.2 against 23.5 at 1e-4 J0).
+DEFAULT_PORTFOLIO = ((False, 1e-4), (False, 1e-2), (True, 1e-4), (True, 1e-2))
 
 
 def _barrier_options(options):
@@ -851,8 +853,8 @@ def design_compensator(
             rho values (decreasing, each above the problem's rho), True for
             1, 1e-1, ... (decades down to the problem's rho), False for none,
             or "portfolio": the runs of `DEFAULT_PORTFOLIO` from the same start
-            (plain Newton at mu0 = 1e-4 J0 and at 1e-2 J0, the decades at
-            1e-4 J0), keeping the lowest J (every run's cost in ``message``
+            (plain Newton and the decades, each at mu0 = 1e-4 J0 and at
+            1e-2 J0), keeping the lowest J (every run's cost in ``message``
             and ``history["runs"]``). Default (None): "portfolio" when G0 is
             None and the method is barrier-newton, False otherwise. The runs
             end in different valleys (paper problem (2, 2), 16 starts: plain

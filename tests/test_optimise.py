@@ -188,7 +188,7 @@ def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
     assert best.cost == pytest.approx(min(r.cost for r in alone), rel=1e-9)
     assert best.iterations == sum(r.iterations for r in alone)
     assert f"best of {len(DEFAULT_PORTFOLIO)} runs" in best.message
-    # A mu0 given by the caller replaces the portfolio's: the two plain runs become one.
+    # A mu0 given by the caller replaces the portfolio's: the runs at two mu0 become one each.
     from jflex._optimise import _portfolio_runs
 
     assert len(_portfolio_runs("portfolio", (1.0,), dict(mu0=1e-3))) == 2
