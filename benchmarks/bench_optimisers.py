@@ -306,10 +306,7 @@ def main():
                      f"CPU, one thread{' (quick budgets)' if q else ''}. " + CAPTION_NOTES)
     if args.random:
         per_start, info = [], []
-        subset = {k: methods[k] for k in ("barrier-newton (default: best of the portfolio)",
-                                          "barrier-newton + rho continuation",
-                                          "barrier-newton + rho continuation at mu0 1e-2 J0", "barrier-newton",
-                                          "barrier-newton at mu0 1e-2 J0", "moerder-calise")}
+        subset = {k: kw for k, kw in methods.items() if k.startswith("barrier-newton") or k == "moerder-calise"}
         for k, (meta, plant) in enumerate(random_subsystems(args.random)):
             problem = ltr_problem(plant.A, plant.B, plant.C, full_state_design(plant).K, obs, 1e-6)
             G0, ok = stabilising_start(problem)

@@ -34,6 +34,7 @@ from ._compensator import CompensatorStructure, closed_loop, ltr_cost, ltr_probl
 from ._dynamics import ArmModel, arm_model
 from ._linalg import lqr
 from ._optimise import (
+    _BARRIER_DEFAULTS,
     KKT_TOLERANCE,
     _barrier_newton_run,
     _feasible,
@@ -46,12 +47,11 @@ from ._params import ArmParams
 from ._sweep import CompensatorController, SweepResult, _scaled_plant, as_controller, check_grid, sweep
 from ._timescale import fast_subsystem, two_time_scale
 
-#: Options of the batched interior-point loop (as in `jflex._optimise`; mu0 relative to J(G0)).
-#: mu0 = 1e-4 (not the single design's 1e-2): from the q2 = 0 stabilising start, (1, 3),
+#: Options of the batched interior-point loop: the single design's (`jflex._optimise`; mu0 relative
+#: to J(G0)) with a larger iteration budget. mu0 = 1e-4: from the q2 = 0 stabilising start, (1, 3),
 #: rho = 1e-6, 60 inner iterations, the loop ends at J 33.7 at q2 = 0 and 17.3 at q2 = 45 deg
 #: against 65.7 and 74.8 with mu0 = 1e-2 (and 37.5, 17.5 with mu0 = 1e-6).
-BATCH_DEFAULTS = dict(mu0=1e-4, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=60, max_iterations=3000,
-                      max_stages=200)
+BATCH_DEFAULTS = {**_BARRIER_DEFAULTS, "max_iterations": 3000}
 
 
 def _options(options: dict) -> dict:
@@ -365,10 +365,8 @@ def _multi_model(objs, margin, temperature, aggregate):
 
 
 @eqx.filter_jit
-def _multi_model_run(objs, G0, margin, temperature, aggregate, opts):
+def _multi_model_run(objs, G0, mu0, margin, temperature, aggregate, opts):
     model = _multi_model(objs, margin, temperature, aggregate)
-    costs0 = jnp.stack([ltr_cost(obj.problem, G0, check=False) for obj in objs])
-    mu0 = opts["mu0"] * jnp.max(costs0)
     return _barrier_newton_run(model, G0, mu0, mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
                                inner_tol=opts["inner_tol"], max_inner=opts["max_inner"],
                                max_iterations=opts["max_iterations"], max_stages=opts["max_stages"])
@@ -461,7 +459,9 @@ def multi_model_design(
     objs = [_Objective(p, start.G) for p in problems]
     costs0 = np.array([float(ltr_cost(p, start.G, check=False)) for p in problems])
     T = temperature * float(np.max(costs0))
-    st = _multi_model_run(objs, start.G, jnp.asarray(float(margin)), jnp.asarray(T), aggregate, _options(options))
+    opts = _options(options)
+    mu0 = jnp.asarray(float(opts["mu0"]) * float(np.max(costs0)))
+    st = _multi_model_run(objs, start.G, mu0, jnp.asarray(float(margin)), jnp.asarray(T), aggregate, opts)
     G = jnp.asarray(st.G)
     costs = np.array([float(ltr_cost(p, G, check=False)) for p in problems])
     alphas = np.array([float(np.max(np.linalg.eigvals(np.asarray(closed_loop(p, G))).real)) for p in problems])
