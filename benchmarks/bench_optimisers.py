@@ -1,7 +1,8 @@
 """Compensator optimisers on the paper problem from the same 16 stabilising starts (issue 5, Speed).
 
-jflex methods (barrier-newton: the default, which keeps the best of the runs of
-`jflex._optimise.DEFAULT_PORTFOLIO`, and each of those runs alone; optax L-BFGS; optax Adam;
+jflex methods (barrier-newton: the default call, which runs `jflex._optimise.DEFAULT_PORTFOLIO`
+from 5 starts (the given start and 4 perturbations of it) and polishes the best end point; the
+portfolio from the one start; each of the portfolio's runs alone; optax L-BFGS; optax Adam;
 Moerder-Calise), each run start by start through `design_compensator`, against a
 plain scipy reference: BFGS with scipy.linalg.solve_continuous_lyapunov and
 the analytic gradients of eq. (22c) and of the barrier, on the same barrier
@@ -36,15 +37,16 @@ from jflex._optimise import (
     design_compensator,
     kkt_residual,
     moerder_calise_fixed_point_test,
+    perturbed_starts,
     stabilising_start,
 )
 
 MARGIN = 0.01
 
 
-def make_starts(problem, n, seed=0, spread=0.5, cache=None):
-    """n stabilising starts: the default start (stabilising_start from G = 0) and n - 1 log-normal
-    perturbations of it, G0 * exp(spread * N(0, 1)) entrywise, each re-stabilised by stabilising_start.
+def make_starts(problem, n, seed=0, cache=None):
+    """n stabilising starts: the default start (stabilising_start from G = 0) and n - 1 seeded log-normal
+    perturbations of it (`jflex.perturbed_starts`, the multi-start of the default design_compensator call).
 
     The starts are cached in ``cache`` (an .npz path) when given, so that the benchmark and the
     multistart experiment use the same starts and a rerun does not rebuild them.
@@ -53,21 +55,10 @@ def make_starts(problem, n, seed=0, spread=0.5, cache=None):
         data = np.load(cache)
         if data["starts"].shape[0] >= n and int(data["seed"]) == seed:
             return data["starts"][:n]
-    rng = np.random.default_rng(seed)
     t = time.perf_counter()
     base, ok = stabilising_start(problem)
-    print(f"start 0 (default): stabilised={ok} in {time.perf_counter() - t:.1f} s", flush=True)
-    starts = [np.asarray(base)]
-    tries = 0
-    while len(starts) < n and tries < 4 * n:
-        tries += 1
-        G0 = np.asarray(base) * np.exp(spread * rng.normal(size=base.shape))
-        t = time.perf_counter()
-        G, ok = stabilising_start(problem, G0, max_stages=30)
-        print(f"start {len(starts)}: stabilised={ok} in {time.perf_counter() - t:.1f} s", flush=True)
-        if ok:
-            starts.append(np.asarray(G))
-    starts = np.stack(starts)
+    starts = np.asarray(perturbed_starts(problem, base, n, seed=seed))
+    print(f"{len(starts)} starts (default start stabilised={ok}) in {time.perf_counter() - t:.1f} s", flush=True)
     if cache:
         os.makedirs(os.path.dirname(cache), exist_ok=True)
         np.savez(cache, starts=starts, seed=seed)
@@ -283,7 +274,9 @@ def main():
     q = args.quick
     newton = dict(max_iterations=200, max_inner=20) if q else dict(max_iterations=1500, max_inner=60)
     methods = {
-        "barrier-newton (default: best of the portfolio)": dict(newton, rho_continuation="portfolio"),
+        "barrier-newton (default: 5 starts x portfolio + polish)": dict(newton, rho_continuation="portfolio",
+                                                                        starts=5, polish=True),
+        "barrier-newton (portfolio, one start)": dict(newton, rho_continuation="portfolio"),
         "barrier-newton + rho continuation": dict(newton, rho_continuation=True),
         "barrier-newton + rho continuation at mu0 1e-2 J0": dict(newton, rho_continuation=True, mu0=1e-2),
         "barrier-newton": newton,

@@ -51,6 +51,7 @@ from ._compensator import ltr_cost as ltr_cost  # noqa: E402
 from ._optimise import CompensatorDesign as CompensatorDesign  # noqa: E402
 from ._optimise import design_compensator as design_compensator  # noqa: E402
 from ._optimise import stabilising_start as stabilising_start  # noqa: E402
+from ._optimise import perturbed_starts as perturbed_starts  # noqa: E402
 from ._optimise import kkt_residual as kkt_residual  # noqa: E402
 from ._robustness import return_difference_sigma as return_difference_sigma  # noqa: E402
 from ._robustness import margins_from_sigma as margins_from_sigma  # noqa: E402

@@ -19,7 +19,13 @@ from . import _paper
 from ._compensator import CompensatorStructure, ltr_problem
 from ._fast import paper_fast_subsystem
 from ._lqr_design import full_state_design
-from ._optimise import design_compensator, moerder_calise, moerder_calise_fixed_point_test, stabilising_start
+from ._optimise import (
+    DEFAULT_STARTS,
+    design_compensator,
+    moerder_calise,
+    moerder_calise_fixed_point_test,
+    stabilising_start,
+)
 from ._robustness import (
     closed_loop_plant_modes,
     margins_from_sigma,
@@ -135,8 +141,11 @@ def paper_fast_design_section(system=None, quick: bool = False, *, bounded: bool
         mc = dict(cost=float(hist[-1]), iterations=it_mc, start_cost=float(hist[0]),
                   note="Moerder-Calise iteration from the same stabilising start (no rho continuation)")
         for bound in variants:
+            # The default call's multi-start for the canonical problem; one start for the bounded variant,
+            # whose barrier's Hessian comes from jax.hessian (about 5 s a run against 0.5 s).
+            starts = 1 if quick or bound is not None else DEFAULT_STARTS
             design = design_compensator(problem, None, G0, margin=CANONICAL["margin"], max_pole_magnitude=bound,
-                                        rho_continuation="portfolio", **budget)
+                                        rho_continuation="portfolio", starts=starts, polish=not quick, **budget)
             entry = compensator_entry(system, design, structure, mc=mc)
             if np.isfinite(design.cost):
                 entry["moerder_calise_fixed_point_change"] = moerder_calise_fixed_point_test(

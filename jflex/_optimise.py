@@ -7,9 +7,9 @@ The canonical problem is
 (and, optionally, every closed-loop pole inside |lambda| <= max_pole_magnitude),
 solved to a KKT point measured in relative coordinates,
 
-    kkt = min_{nu >= 0} || G o (grad J + sum_i nu_i grad c_i) || / J,
+    kkt = min_{nu >= 0} max(|| G o (grad J + sum_i nu_i grad c_i) || / J, sum_i nu_i |c_i| / J),
 
-with c_i the active spectral constraints (o: entrywise product). The default
+with c_i the spectral constraints near their bound (o: entrywise product). The default
 method is an interior-point method: the log-barrier
 
     phi_mu(G) = J(G) + mu * B(G),   B = log trace X_m + [log trace X_r],
@@ -38,6 +38,7 @@ point), are there for comparison and as cross-checks.
 from __future__ import annotations
 
 import functools
+import itertools
 import time
 from typing import Any, Sequence
 
@@ -388,6 +389,64 @@ def stabilising_start(
     return G, abscissa(G) < target_abscissa
 
 
+#: Spread of the log-normal perturbations of `perturbed_starts` (G * exp(spread * N(0, 1)) entrywise).
+START_SPREAD = 0.5
+#: Starting points of the default `design_compensator` call (the default start and 4 perturbations of it).
+DEFAULT_STARTS = 5
+
+
+def perturbed_starts(
+    problem: LTRProblem,
+    G0: Float[ArrayLike, "p q"],
+    n: int,
+    *,
+    seed: int = 0,
+    spread: float = START_SPREAD,
+    target_abscissa: float = -0.05,
+    max_pole_magnitude: float | None = None,
+) -> Float[Array, "k p q"]:
+    """G0 and up to n - 1 seeded log-normal perturbations of it, each made stabilising.
+
+    Each perturbation G0 * exp(spread * N(0, 1)) (entrywise, numpy's
+    ``default_rng(seed)``) is re-stabilised by `stabilising_start` (at most 30
+    shift stages) and kept if its abscissa is below ``target_abscissa`` (and,
+    if given, its poles inside ``max_pole_magnitude``); at most 4 n
+    perturbations are tried. Not jit-compatible (a Python loop of
+    `stabilising_start` calls, each compiled once per problem shape).
+
+    Arguments:
+        problem: the `LTRProblem`.
+        G0: the first start (returned first, unchanged).
+        n: the number of starts wanted (>= 1).
+        seed: the seed of the perturbations.
+        spread: standard deviation of log |G| of the perturbations.
+        target_abscissa: the abscissa each start must clear.
+        max_pole_magnitude: optional bound on every closed-loop |lambda| of a start.
+
+    Returns:
+        The starts, shape (k, p, q) with 1 <= k <= n (k < n only if too many
+        perturbations failed to stabilise).
+    """
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise ValueError(f"the number of starts must be an integer >= 1, got {n!r}")
+    base = _check_gain(problem, G0)
+    found = _perturbations(problem, base, 4 * n, seed=seed, spread=spread, target_abscissa=target_abscissa,
+                           max_pole_magnitude=max_pole_magnitude)
+    return jnp.asarray(np.stack([np.asarray(base)] + list(itertools.islice(found, n - 1))))
+
+
+def _perturbations(problem, base, tries, *, seed, spread, target_abscissa, max_pole_magnitude):
+    """The stabilised perturbations of `perturbed_starts`, one at a time (out of at most ``tries``)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(tries):
+        G, ok = stabilising_start(problem, np.asarray(base) * np.exp(spread * rng.normal(size=base.shape)),
+                                  target_abscissa=target_abscissa, max_stages=30)
+        if ok and max_pole_magnitude is not None:
+            ok = float(jnp.max(jnp.abs(_eigvals(closed_loop(problem, G))))) < max_pole_magnitude
+        if ok:
+            yield jnp.asarray(G)
+
+
 def _stabilise_model(problems, c):
     """model of sum_i log trace X_c,i, (A_c,i(G) - c I) X + X (.)^T + I = 0: finite iff every alpha_i < c (mu unused)."""
 
@@ -427,7 +486,7 @@ def _stabilise_stage(problems, G, c, inner):
 
 
 def _active_constraints(problem, G, margin, max_pole_magnitude, rel_tol):
-    """Smooth spectral constraint functions c_i(G) <= 0 that are (nearly) active at G."""
+    """Smooth spectral constraint functions c_i(G) <= 0 that are nearly active at G, with their values."""
     B, C = problem.B_aug, problem.C_aug
 
     def eigs(G):
@@ -439,11 +498,13 @@ def _active_constraints(problem, G, margin, max_pole_magnitude, rel_tol):
     fns = []
     alpha = float(np.max(ev.real))
     if alpha + margin > -rel_tol * max(margin, 1e-12):
-        fns.append(("margin", lambda G: jnp.max(jnp.real(eigs(G))) + margin))
+        fns.append(("margin", lambda G: jnp.max(jnp.real(eigs(G))) + margin, alpha + margin))
     if max_pole_magnitude is not None:
         rad = float(np.max(np.abs(ev)))
         if rad - max_pole_magnitude > -rel_tol * max_pole_magnitude:
-            fns.append(("pole_magnitude", lambda G: (jnp.max(jnp.abs(eigs(G))) - max_pole_magnitude) / max_pole_magnitude))
+            fns.append(("pole_magnitude",
+                        lambda G: (jnp.max(jnp.abs(eigs(G))) - max_pole_magnitude) / max_pole_magnitude,
+                        (rad - max_pole_magnitude) / max_pole_magnitude))
     return fns
 
 
@@ -453,43 +514,54 @@ def kkt_residual(
     *,
     margin: float = 0.01,
     max_pole_magnitude: float | None = None,
-    active_tol: float = 1e-3,
+    active_tol: float = 1e-2,
     shift: float = 0.0,
 ) -> dict:
-    """Relative KKT residual min_{nu >= 0} |G o (grad J + sum nu_i grad c_i)| / J.
+    """Relative KKT residual of the canonical problem at a feasible G.
 
-    The constraints counted as active are the spectral ones within
-    ``active_tol`` (relative) of their bound: c = alpha(A_c) + margin and, if
-    given, c = (max |lambda| - max_pole_magnitude) / max_pole_magnitude. Their
+        kkt = min_{nu >= 0} max( |G o (grad J + sum_i nu_i grad c_i)| / J,  sum_i nu_i |c_i| / J ),
+
+    stationarity of the Lagrangian in relative coordinates and complementarity
+    (nu_i c_i = 0), both relative to J. The constraints that may carry a
+    multiplier are the spectral ones within ``active_tol`` (relative) of their
+    bound: c = alpha(A_c) + margin (relative to the margin) and, if given,
+    c = (max |lambda| - max_pole_magnitude) / max_pole_magnitude. Their
     gradients come from the eigenvalue derivative (a simple rightmost eigenvalue
-    or conjugate pair). With no active constraint this is |G o grad J| / J.
+    or conjugate pair); nu is fitted to stationarity by least squares over each
+    support (a point 3e-5 inside the margin, as the interior-point method leaves
+    it, gets its multiplier and pays nu |c| for it). With no such constraint
+    this is |G o grad J| / J.
 
     Returns:
         dict with ``kkt`` (the residual), ``stationarity`` (|G o grad J| / J),
-        ``multipliers`` {name: nu}, ``active`` (names).
+        ``complementarity`` (sum nu_i |c_i| / J at the multipliers chosen),
+        ``multipliers`` {name: nu}, ``active`` (names of the constraints considered).
     """
     G = _check_gain(problem, G)
     J, g = jax.value_and_grad(lambda G: ltr_cost(problem, G, shift=shift, check=False))(G)
+    J = float(J)
     s = jnp.abs(G).ravel()
     gx = np.asarray(g).ravel() * np.asarray(s)
     fns = _active_constraints(problem, G, margin, max_pole_magnitude, active_tol) if shift == 0.0 else []
-    names = [name for name, _ in fns]
+    names = [name for name, _, _ in fns]
     stationarity = float(np.linalg.norm(gx) / J)
-    if not fns:
-        return dict(kkt=stationarity, stationarity=stationarity, multipliers={}, active=[])
-    Acols = np.stack([np.asarray(jax.grad(fn)(G)).ravel() * np.asarray(s) for _, fn in fns], axis=1)
-    # Non-negative least squares for at most two multipliers: try all supports.
-    best = (stationarity, np.zeros(len(fns)))
-    for mask in range(1, 2 ** len(fns)):
-        idx = [i for i in range(len(fns)) if mask >> i & 1]
-        nu_sub = np.linalg.lstsq(Acols[:, idx], -gx, rcond=None)[0]
-        if np.all(nu_sub >= 0):
-            nu = np.zeros(len(fns))
-            nu[idx] = nu_sub
-            res = float(np.linalg.norm(gx + Acols @ nu) / J)
-            if res < best[0]:
-                best = (res, nu)
-    return dict(kkt=best[0], stationarity=stationarity, multipliers=dict(zip(names, best[1].tolist())), active=names)
+    best = dict(kkt=stationarity, complementarity=0.0, nu=np.zeros(len(fns)))
+    if fns:
+        Acols = np.stack([np.asarray(jax.grad(fn)(G)).ravel() * np.asarray(s) for _, fn, _ in fns], axis=1)
+        values = np.array([abs(c) for _, _, c in fns])
+        # Non-negative least squares for at most two multipliers: try all supports.
+        for mask in range(1, 2 ** len(fns)):
+            idx = [i for i in range(len(fns)) if mask >> i & 1]
+            nu_sub = np.linalg.lstsq(Acols[:, idx], -gx, rcond=None)[0]
+            if np.all(nu_sub >= 0):
+                nu = np.zeros(len(fns))
+                nu[idx] = nu_sub
+                comp = float(nu @ values / J)
+                res = max(float(np.linalg.norm(gx + Acols @ nu) / J), comp)
+                if res < best["kkt"]:
+                    best = dict(kkt=res, complementarity=comp, nu=nu)
+    return dict(kkt=best["kkt"], stationarity=stationarity, complementarity=best["complementarity"],
+                multipliers=dict(zip(names, best["nu"].tolist())), active=names)
 
 
 # --------------------------------------------------------------------------- result
@@ -503,8 +575,9 @@ class CompensatorDesign(eqx.Module):
         G: [N P_w].
         cost: J(G) of eq. (21) with the paper's X0~ (unshifted, for every formulation),
             checked by an independent Lyapunov solve (see ``cost_check``).
-        grad_norm: the relative KKT residual min_nu |G o (grad J + nu grad c)| / J
-            (|G o grad J| / J when no constraint is active).
+        grad_norm: the relative KKT residual of `kkt_residual`: stationarity
+            |G o (grad J + nu grad c)| / J and complementarity nu |c| / J
+            (|G o grad J| / J when no constraint is near its bound).
         stationarity: |G o grad J| / J.
         iterations: iterations of the method.
         wall_time_s: wall-clock time of the call (including compilation).
@@ -562,7 +635,8 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
         trustworthy = (abs(check["cost_sign"] - cost) <= 1e-6 * abs(cost) and check["residual_L"] < 1e-8
                        and cost > 0)
     else:
-        check, kkt, cost, trustworthy = {}, dict(kkt=np.inf, stationarity=np.inf, multipliers={}, active=[]), np.inf, False
+        check, kkt, cost, trustworthy = {}, dict(kkt=np.inf, stationarity=np.inf, complementarity=np.inf,
+                                                   multipliers={}, active=[]), np.inf, False
     converged = feasible and trustworthy and kkt["kkt"] <= tol
     parts = []
     if not feasible:
@@ -763,6 +837,35 @@ def _resolve_rho_continuation(rho_continuation, method, G0_given):
     return rho_continuation
 
 
+#: The polishing run of `design_compensator` (``polish``): barrier Newton from the best end point, at the
+#: small barrier weights only (mu0 1e-8 J, then the schedule's factor 0.2 down to mu_final 1e-10 J:
+#: three stages), 300 iterations per stage. Paper problem (1, 3), the best of 20 runs at J 16.17 with
+#: a relative KKT residual of 7.5: J 15.30, KKT 3.9e-2 after 900 iterations (0.3 s).
+POLISH_OPTIONS = dict(mu0=1e-8, max_inner=300, max_iterations=900)
+
+
+def _word_of(formulation):
+    return "J of the shifted loop" if formulation == "shifted" else "J"
+
+
+def _resolve_polish(polish, method, G0_given):
+    """``polish=None``: True for barrier-newton without G0 (the default call), else False."""
+    if polish is None:
+        return method == "barrier-newton" and not G0_given
+    if polish and method != "barrier-newton":
+        raise ValueError(f"polish is implemented for method 'barrier-newton' only, not {method!r}")
+    return bool(polish)
+
+
+def _resolve_starts(starts, G0_given):
+    """The number of starting points for ``starts=None``: `DEFAULT_STARTS` without G0, else 1."""
+    if starts is None:
+        return 1 if G0_given else DEFAULT_STARTS
+    if not (isinstance(starts, (int, np.integer)) and not isinstance(starts, bool) and starts >= 1):
+        raise ValueError(f"starts must be an integer >= 1, got {starts!r}")
+    return int(starts)
+
+
 def _portfolio_runs(rho_continuation, rhos, options):
     """(continuation rhos, options) of each run: the `DEFAULT_PORTFOLIO` for "portfolio", else one run.
 
@@ -826,6 +929,9 @@ def design_compensator(
     max_pole_magnitude: float | None = None,
     tol: float = KKT_TOLERANCE,
     rho_continuation: bool | str | tuple[float, ...] | None = None,
+    starts: int | None = None,
+    start_seed: int = 0,
+    polish: bool | None = None,
     record_iterates: bool = False,
     **options,
 ) -> CompensatorDesign:
@@ -865,6 +971,20 @@ def design_compensator(
             sum and the recorded iterates are those of all runs in order (the
             last one is the returned G only if the last run won).
             Each continuation stage runs at most ``CONTINUATION_STAGE_ITERATIONS``.
+        starts: the number of starting points (multi-start): the start (G0,
+            or the default start) and ``starts - 1`` seeded log-normal
+            perturbations of it (`perturbed_starts`), each run with every run
+            of the plan above, keeping the lowest J over all. Default (None):
+            `DEFAULT_STARTS` (5) when G0 is None, 1 otherwise. From one start
+            the lowest known minimum is often missed (paper problem (2, 2):
+            the default start's four runs end at J 16.02 to 24.1, the best
+            runs from its four perturbations at 15.99, 14.59, 14.57 and
+            15.98); ``iterations`` sums
+            all runs, ``history["runs"]`` lists each run's start and cost.
+        start_seed: the seed of the perturbed starts.
+        polish: barrier-newton only: after all runs, one more run from the
+            best end point at the small barrier weights (`POLISH_OPTIONS`),
+            kept if its J is not higher. Default (None): True when G0 is None.
         record_iterates: barrier-newton only: keep every iterate, as
             ``history["iterates"]``, a list of (seconds since the call began, G)
             (for time-to-target benchmarks; the costs are not evaluated during
@@ -887,10 +1007,13 @@ def design_compensator(
         raise ValueError(f"formulation must be one of {FORMULATIONS}, got {formulation!r}")
     if not margin >= 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
-    rho_continuation = _resolve_rho_continuation(rho_continuation, method, G0 is not None)
+    G0_given = G0 is not None
+    rho_continuation = _resolve_rho_continuation(rho_continuation, method, G0_given)
     rhos = _continuation_rhos(problem, method, rho_continuation)
     if record_iterates and method != "barrier-newton":
         raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
+    n_starts = _resolve_starts(starts, G0_given)
+    do_polish = _resolve_polish(polish, method, G0_given)
     notes = []
     if G0 is None:
         G0, ok = stabilising_start(problem, target_abscissa=-max(5 * margin, 0.05))
@@ -906,8 +1029,13 @@ def design_compensator(
             )
         if max_pole_magnitude is not None and not np.max(np.abs(ev)) < max_pole_magnitude:
             raise ValueError(f"G0 has a closed-loop pole of magnitude {np.max(np.abs(ev)):.6g} > {max_pole_magnitude}")
-    obj = _Objective(problem, jnp.asarray(G0))
-    history = None
+    # The perturbed starts are made one at a time, after the runs from the starts before them (so that
+    # the first run's iterates are timed from the call, as a single-start call's are).
+    perturbations = _perturbations(problem, G0, 4 * n_starts, seed=start_seed, spread=START_SPREAD,
+                                   target_abscissa=-max(5 * margin, 0.05), max_pole_magnitude=max_pole_magnitude)
+    start_points = itertools.islice(itertools.chain([G0], perturbations), n_starts)
+    if method == "moerder-calise" and formulation != "margin":
+        raise ValueError("moerder-calise runs on the margin formulation only")
     iterates = []
 
     def record(began, Gs, ran):
@@ -918,37 +1046,72 @@ def design_compensator(
             iterates.append((start + (now - start) * (k + 1) / len(Gs), G))
 
     on_chunk = record if record_iterates else None
-    if method == "barrier-newton":
-        plans = _portfolio_runs(rho_continuation, rhos, options)
-        runs = [_continued_barrier_newton(problem, G0, plan, formulation, margin, max_pole_magnitude, run_options,
-                                          on_chunk) for plan, run_options in plans]
-        # The runs are compared on the objective they minimise (J of the shifted loop for "shifted").
-        shift = margin if formulation == "shifted" else 0.0
-        costs = [float(ltr_cost(problem, run[0], shift=shift, check=False)) for run in runs]
-        best = int(np.argmin(np.nan_to_num(costs, nan=np.inf)))
-        G, _, more, history = runs[best]
-        iterations = sum(run[1] for run in runs)
-        if len(runs) > 1:
-            word = "J of the shifted loop" if formulation == "shifted" else "J"
-            described = [("with" if plan else "without") + f" rho continuation, mu0 {run_options['mu0']:g} J0"
-                         for plan, run_options in plans]
+    plans = _portfolio_runs(rho_continuation, rhos, options) if method == "barrier-newton" else [((), options)]
+    runs = []  # one dict per (start, plan), in the order they ran
+    n_started = 0
+    for i, S in enumerate(start_points):
+        S = jnp.asarray(S)
+        n_started += 1
+        for plan, run_options in plans:
+            if method == "barrier-newton":
+                G, its, more, hist = _continued_barrier_newton(problem, S, plan, formulation, margin,
+                                                               max_pole_magnitude, run_options, on_chunk)
+            elif method in ("lbfgs", "adam"):
+                G, its, more, hist = _run_optax(_Objective(problem, S), S, formulation, margin, max_pole_magnitude,
+                                                run_options, method)
+            else:
+                G, its, hist = moerder_calise(problem, S, margin=margin,
+                                              max_iterations=run_options.get("max_iterations", 2000))
+                more = []
+            runs.append(dict(start=i, plan=plan, options=run_options, G=G, iterations=its, notes=more, history=hist))
+    # The runs are compared on the objective they minimise (J of the shifted loop for "shifted").
+    shift = margin if formulation == "shifted" else 0.0
+    costs = [float(ltr_cost(problem, run["G"], shift=shift, check=False)) for run in runs]
+    best = int(np.argmin(np.nan_to_num(costs, nan=np.inf)))
+    G, history = runs[best]["G"], runs[best]["history"]
+    iterations = sum(run["iterations"] for run in runs)
+    if len(runs) > 1:
+        word = _word_of(formulation)
+
+        def describe(run):
+            if method != "barrier-newton":
+                return method
+            return ("with" if run["plan"] else "without") + f" rho continuation, mu0 {_barrier_options(run['options'])['mu0']:g} J0"
+
+        if n_started == 1:
             notes.append(f"best of {len(runs)} runs from the same start: "
-                         + "; ".join(f"{d}: {word} {c:.6g}" for d, c in zip(described, costs))
+                         + "; ".join(f"{describe(r)}: {word} {c:.6g}" for r, c in zip(runs, costs))
                          + f"; kept run {best + 1}")
-            history = dict(history, runs=[dict(rho_continuation=bool(plan), mu0=float(run_options["mu0"]), cost=c,
-                                               iterations=run[1])
-                                          for (plan, run_options), c, run in zip(plans, costs, runs)], best_run=best)
-        if record_iterates:
-            history["iterates"] = iterates
-        notes.extend(more)
-    elif method in ("lbfgs", "adam"):
-        G, iterations, more, history = _run_optax(obj, G0, formulation, margin, max_pole_magnitude, options, method)
-        notes.extend(more)
-    else:
-        if formulation != "margin":
-            raise ValueError("moerder-calise runs on the margin formulation only")
-        G, iterations, history = moerder_calise(problem, G0, margin=margin,
-                                                max_iterations=options.get("max_iterations", 2000))
+        else:
+            lowest = [min(c for r, c in zip(runs, costs) if r["start"] == i) for i in range(n_started)]
+            notes.append(f"best of {len(runs)} runs ({len(plans)} from each of {n_started} starts: the start and "
+                         f"{n_started - 1} seeded log-normal perturbations of it, seed {start_seed}): lowest "
+                         f"{word} per start " + ", ".join(f"{c:.6g}" for c in lowest)
+                         + f"; kept start {runs[best]['start'] + 1} ({describe(runs[best])})")
+        table = [dict(start=r["start"], cost=c, iterations=r["iterations"],
+                      **(dict(rho_continuation=bool(r["plan"]), mu0=float(_barrier_options(r["options"])["mu0"]))
+                         if method == "barrier-newton" else {}))
+                 for r, c in zip(runs, costs)]
+        history = dict(history if isinstance(history, dict) else dict(trace=history), runs=table, best_run=best)
+    notes.extend(runs[best]["notes"])
+    if do_polish:
+        # The best end point of a run is often far from stationary (the barrier schedule ended with the inner
+        # iterations cut at max_inner): a long run at the small barrier weights continues from it.
+        polish_options = {**options, **POLISH_OPTIONS}
+        Gp, its, more, _ = _run_barrier_newton(_Objective(problem, jnp.asarray(G)), G, formulation, margin,
+                                               max_pole_magnitude, polish_options, on_chunk)
+        iterations += its
+        cost_p = float(ltr_cost(problem, Gp, shift=shift, check=False))
+        kept = bool(np.isfinite(cost_p) and cost_p <= costs[best])
+        notes.append(f"polish ({its} iterations at mu0 {POLISH_OPTIONS['mu0']:g} J, {POLISH_OPTIONS['max_inner']} per "
+                     f"stage): {_word_of(formulation)} {costs[best]:.6g} -> {cost_p:.6g}" + ("" if kept else ", not kept"))
+        if kept:
+            G = Gp
+            notes.extend(more)
+        history = dict(history if isinstance(history, dict) else dict(trace=history),
+                       polish=dict(cost_before=costs[best], cost_after=cost_p, iterations=its, kept=kept))
+    if record_iterates:
+        history["iterates"] = iterates
     return _finalise(problem, G, method=method, formulation=formulation, margin=margin,
                      max_pole_magnitude=max_pole_magnitude, iterations=iterations, t0=t0, tol=tol, notes=notes,
                      history=history)

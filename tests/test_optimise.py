@@ -94,11 +94,17 @@ def test_kkt_residual_without_active_constraint_is_relative_stationarity(paper_p
 
 
 def test_kkt_residual_uses_the_margin_multiplier(paper_problem, default_design):
-    # On the margin, kkt = min_{nu >= 0} |G o (grad J + nu grad alpha)| / J <= |G o grad J| / J.
+    # On the margin, kkt = min_{nu >= 0} max(|G o (grad J + nu grad alpha)| / J, nu |alpha + margin| / J)
+    # <= |G o grad J| / J (nu = 0 is a candidate), and the complementarity term is nu |c| / J exactly.
     d = default_design
     out = kkt_residual(paper_problem, d.G, margin=MARGIN)
     assert out["kkt"] <= out["stationarity"] + 1e-15
     assert all(nu >= 0 for nu in out["multipliers"].values())
+    assert out["active"] == ["margin"]
+    nu = out["multipliers"]["margin"]
+    c = abs(_abscissa(paper_problem, d.G) + MARGIN)
+    assert out["complementarity"] == pytest.approx(nu * c / d.cost, rel=1e-6, abs=1e-300)
+    assert out["kkt"] >= out["complementarity"]
 
 
 def test_moerder_calise_decreases_and_keeps_margin(paper_problem, start):
@@ -192,6 +198,62 @@ def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
     from jflex._optimise import _portfolio_runs
 
     assert len(_portfolio_runs("portfolio", (1.0,), dict(mu0=1e-3))) == 2
+
+
+def test_multistart_keeps_the_lowest_cost_over_perturbed_starts(paper_problem, start):
+    # starts=3: the start and two seeded log-normal perturbations, each re-stabilised; the design is the
+    # lowest of the single-start calls from those points (same budget), iterations summed.
+    from jflex._optimise import perturbed_starts
+
+    points = perturbed_starts(paper_problem, start, 3)
+    assert points.shape == (3, 4, 6)
+    np.testing.assert_array_equal(points[0], start)
+    np.testing.assert_array_equal(points, perturbed_starts(paper_problem, start, 3))  # seeded
+    assert all(_abscissa(paper_problem, G) < -0.05 for G in points)
+    assert not np.allclose(points[1], points[2])
+    budget = dict(max_iterations=30, max_inner=15)
+    best = design_compensator(paper_problem, None, start, rho_continuation=False, starts=3, **budget)
+    alone = [design_compensator(paper_problem, None, G, rho_continuation=False, **budget) for G in points]
+    assert [r["start"] for r in best.history["runs"]] == [0, 1, 2]
+    for run, single in zip(best.history["runs"], alone):
+        assert abs(run["cost"] - single.cost) <= 1e-9 * single.cost
+    assert best.cost == pytest.approx(min(r.cost for r in alone), rel=1e-9)
+    assert best.iterations == sum(r.iterations for r in alone)
+    assert "from each of 3 starts" in best.message
+    with pytest.raises(ValueError, match="starts must be an integer"):
+        design_compensator(paper_problem, None, start, starts=0)
+
+
+def test_polish_continues_from_the_best_point(paper_problem, start):
+    # polish=True: one more barrier-Newton run at the small barrier weights from the end point; it is
+    # kept only if J did not rise, and its iterations are counted.
+    from jflex._optimise import POLISH_OPTIONS
+
+    budget = dict(max_iterations=30, max_inner=15)
+    plain = design_compensator(paper_problem, None, start, rho_continuation=False, **budget)
+    d = design_compensator(paper_problem, None, start, rho_continuation=False, polish=True, **budget)
+    pol = d.history["polish"]
+    assert pol["cost_before"] == pytest.approx(plain.cost, rel=1e-9)
+    assert 0 < pol["iterations"] <= POLISH_OPTIONS["max_iterations"]
+    assert d.iterations == plain.iterations + pol["iterations"]
+    assert d.cost <= plain.cost * (1 + 1e-9)
+    assert d.cost == pytest.approx(pol["cost_after"] if pol["kept"] else plain.cost, rel=1e-9)
+    assert "polish" in d.message
+    with pytest.raises(ValueError, match="polish"):
+        design_compensator(paper_problem, "lbfgs", start, polish=True)
+
+
+def test_default_call_resolution():
+    # Without G0 the default call is multi-start (DEFAULT_STARTS) and polished; with G0, one start, no polish.
+    from jflex._optimise import DEFAULT_STARTS, _resolve_polish, _resolve_starts
+
+    assert _resolve_starts(None, False) == DEFAULT_STARTS == 5
+    assert _resolve_starts(None, True) == 1 and _resolve_starts(3, True) == 3
+    assert _resolve_polish(None, "barrier-newton", False) and not _resolve_polish(None, "barrier-newton", True)
+    assert not _resolve_polish(None, "lbfgs", False)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="starts"):
+            _resolve_starts(bad, False)
 
 
 def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_problem, start):
