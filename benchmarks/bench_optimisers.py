@@ -158,12 +158,11 @@ def run_methods(problem, starts, methods, *, scipy_maxiter, label="paper"):
         J, kkt, ok, mc = assess(problem, G)
         reference.append(dict(problem=label, method="scipy BFGS (reference)", start=i, cost=J, kkt=kkt, success=ok,
                               mc_fixed_point=mc, run_s=run_s, iterations=it, compile_s=0.0,
-                              t_to_scipy_cost=run_s))
+                              t_to_scipy_cost=run_s, recorded=True))
         print(reference[-1], flush=True)
-    for name, kw in methods.items():
+    for name, (method, kw) in methods.items():
         # First call on start 0 compiles; the second call on the same start is the run time.
-        method = name.split(" ")[0]
-        record = method == "barrier-newton"
+        record = method == "barrier-newton"  # the methods that can keep their iterates
         t = time.perf_counter()
         design_compensator(problem, method, starts[0], **kw)
         first = time.perf_counter() - t
@@ -176,7 +175,7 @@ def run_methods(problem, starts, methods, *, scipy_maxiter, label="paper"):
                      else float("nan"))
             per_start.append(dict(problem=label, method=f"jflex {name}", start=i, cost=J, kkt=kkt, success=ok,
                                   mc_fixed_point=mc, run_s=d.wall_time_s, iterations=d.iterations,
-                                  compile_s=compile_s, t_to_scipy_cost=reach))
+                                  compile_s=compile_s, t_to_scipy_cost=reach, recorded=record))
             print(per_start[-1], flush=True)
     return per_start + reference
 
@@ -193,7 +192,7 @@ def summarise(per_start):
         speed = np.array([ref[(r["problem"], r["start"])]["run_s"] / r["t_to_scipy_cost"] for r in rs])
         reached = np.isfinite(reach)
         rows.append(dict(
-            method=m, starts=len(rs), compile_s=rs[0]["compile_s"],
+            method=m, starts=len(rs), compile_s=rs[0]["compile_s"], recorded=rs[0]["recorded"],
             run_s_median=float(np.median([r["run_s"] for r in rs])),
             iterations_mean=float(np.mean([r["iterations"] for r in rs])), cost_best=float(np.min(costs)),
             cost_median=float(np.median(costs)), kkt_best=float(min(r["kkt"] for r in rs)),
@@ -226,8 +225,7 @@ def write_optimiser_tables(out, stem, per_start, rows, caption):
     for r in rows:
         reach = "-" if np.isnan(r["t_to_scipy_cost_median"]) else f"{r['t_to_scipy_cost_median']:.3g}"
         speed = "-" if np.isnan(r["speedup_to_scipy_cost_median"]) else f"{r['speedup_to_scipy_cost_median']:.1f}x"
-        recorded = "barrier-newton" in r["method"] or r["method"].startswith("scipy")
-        share = f"{r['reached_scipy_cost']:.0%}" if recorded else "-"
+        share = f"{r['reached_scipy_cost']:.0%}" if r["recorded"] else "-"
         lines.append(f"| {r['method']} | {r['compile_s']:.1f} | {r['run_s_median']:.2f} | "
                      f"{t_ref / r['run_s_median']:.2f}x | {r['iterations_mean']:.0f} | {r['cost_best']:.6g} | "
                      f"{r['cost_median']:.6g} | {r['kkt_best']:.1e} | {r['success_rate']:.0%} | "
@@ -273,17 +271,19 @@ def main():
     os.makedirs(out, exist_ok=True)
     q = args.quick
     newton = dict(max_iterations=200, max_inner=20) if q else dict(max_iterations=1500, max_inner=60)
+    # label: (method, options); the label names the row in the tables.
     methods = {
-        "barrier-newton (default: 5 starts x portfolio + polish)": dict(newton, rho_continuation="portfolio",
-                                                                        starts=5, polish=True),
-        "barrier-newton (portfolio, one start)": dict(newton, rho_continuation="portfolio"),
-        "barrier-newton + rho continuation": dict(newton, rho_continuation=True),
-        "barrier-newton + rho continuation at mu0 1e-2 J0": dict(newton, rho_continuation=True, mu0=1e-2),
-        "barrier-newton": newton,
-        "barrier-newton at mu0 1e-2 J0": dict(newton, mu0=1e-2),
-        "lbfgs": dict(steps_per_stage=20 if q else 100),
-        "adam": dict(steps_per_stage=50 if q else 500),
-        "moerder-calise": dict(max_iterations=50 if q else 500),
+        "barrier-newton (default: 5 starts x portfolio + polish)": ("barrier-newton", dict(
+            newton, rho_continuation="portfolio", starts=5, polish=True)),
+        "barrier-newton (portfolio, one start)": ("barrier-newton", dict(newton, rho_continuation="portfolio")),
+        "barrier-newton + rho continuation": ("barrier-newton", dict(newton, rho_continuation=True)),
+        "barrier-newton + rho continuation at mu0 1e-2 J0": ("barrier-newton", dict(newton, rho_continuation=True,
+                                                                                    mu0=1e-2)),
+        "barrier-newton": ("barrier-newton", newton),
+        "barrier-newton at mu0 1e-2 J0": ("barrier-newton", dict(newton, mu0=1e-2)),
+        "lbfgs": ("lbfgs", dict(steps_per_stage=20 if q else 100)),
+        "adam": ("adam", dict(steps_per_stage=50 if q else 500)),
+        "moerder-calise": ("moerder-calise", dict(max_iterations=50 if q else 500)),
     }
     scipy_maxiter = 50 if q else 200
     if not args.skip_paper:
@@ -299,7 +299,7 @@ def main():
                      f"CPU, one thread{' (quick budgets)' if q else ''}. " + CAPTION_NOTES)
     if args.random:
         per_start, info = [], []
-        subset = {k: kw for k, kw in methods.items() if k.startswith("barrier-newton") or k == "moerder-calise"}
+        subset = {k: v for k, v in methods.items() if v[0] in ("barrier-newton", "moerder-calise")}
         for k, (meta, plant) in enumerate(random_subsystems(args.random)):
             problem = ltr_problem(plant.A, plant.B, plant.C, full_state_design(plant).K, obs, 1e-6)
             G0, ok = stabilising_start(problem)

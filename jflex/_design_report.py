@@ -141,11 +141,10 @@ def paper_fast_design_section(system=None, quick: bool = False, *, bounded: bool
         mc = dict(cost=float(hist[-1]), iterations=it_mc, start_cost=float(hist[0]),
                   note="Moerder-Calise iteration from the same stabilising start (no rho continuation)")
         for bound in variants:
-            # The default call's multi-start for the canonical problem; one start for the bounded variant,
-            # whose barrier's Hessian comes from jax.hessian (about 5 s a run against 0.5 s).
-            starts = 1 if quick or bound is not None else DEFAULT_STARTS
+            # The default call's multi-start and polish, from the start computed above.
             design = design_compensator(problem, None, G0, margin=CANONICAL["margin"], max_pole_magnitude=bound,
-                                        rho_continuation="portfolio", starts=starts, polish=not quick, **budget)
+                                        rho_continuation="portfolio", starts=1 if quick else DEFAULT_STARTS,
+                                        polish=not quick, **budget)
             entry = compensator_entry(system, design, structure, mc=mc)
             if np.isfinite(design.cost):
                 entry["moerder_calise_fixed_point_change"] = moerder_calise_fixed_point_test(

@@ -66,7 +66,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Complex, Float
 
 from ._compensator import LTRProblem, closed_loop
-from ._linalg import _kron_factor, _kron_solve
+from ._linalg import _kron_factor, _kron_solve, solve_lyapunov
 
 SOLVERS = ("auto", "eig", "kron")
 
@@ -173,6 +173,42 @@ def _log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
     return (jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2), jnp.maximum(rX, rS)
 
 
+def _cayley_log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, radius):
+    """log trace X_r, Cay X_r + X_r Cay^T + I = 0, Cay = (M - I)^-1 (M + I), M = A_c / radius.
+
+    Cay = I + 2 N with N = (M - I)^-1 has the eigenvectors of A_c and the
+    eigenvalues (lambda + r) / (lambda - r) (Hurwitz iff every |lambda| < r).
+    Its derivative along a gain E is dCay = B^ E C^ with B^ = (2 / r) N B~ and
+    C^ = C~ N, so the first-order terms are those of `_log_trace_eig` with
+    B~ -> -B^, C~ -> C^; the second derivative of Cay,
+    (2 / r^2)(N B~ E2 C~ N B~ E1 C~ N + (1 <-> 2)), adds to the Hessian of
+    trace X_r the term (4 / r^2)(P_ja Z_bi + P_bi Z_ja), P = C^ X_r S_r N B~,
+    Z = C^ B~ (S_r the adjoint solution), at the unit gains E1 = e_i e_j^T,
+    E2 = e_a e_b^T.
+    """
+    B, C = problem.B_aug, problem.C_aug
+    p, q = G.shape
+    n = B.shape[0]
+    eye = jnp.eye(n, dtype=B.dtype)
+    N = jnp.linalg.solve(factor.A / radius - eye, eye)
+    cay = EigenFactor(eye + 2.0 * N, (factor.lam + radius) / (factor.lam - radius), factor.V, factor.Vinv)
+    X, rX = _eig_solve(cay, eye)
+    Sm, rS = _eig_solve(cay, eye, transpose=True)
+    B_eff, C_eff = -(2.0 / radius) * N @ B, C @ N
+    T = jnp.trace(X)
+    XCt = X @ C_eff.T
+    U = -Sm @ B_eff
+    gT = 2.0 * U.T @ XCt
+    V, W = factor.V, factor.Vinv
+    HT = _pair_hessian(W @ B_eff, W @ XCt, V.T @ U, V.T @ C_eff.T, _inverse_sums(cay, 0.0))
+    P, Z = C_eff @ X @ Sm @ N @ B, C_eff @ B
+    extra = jnp.einsum("ja,bi->ijab", P, Z) + jnp.einsum("bi,ja->ijab", P, Z)
+    HT = HT + (4.0 / radius**2) * extra.reshape(p * q, p * q)
+    HT = 0.5 * (HT + HT.T)
+    gv = gT.ravel()
+    return (jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2), jnp.maximum(rX, rS)
+
+
 # --------------------------------------------------------------------------- Kronecker
 
 
@@ -228,6 +264,20 @@ def _log_trace_kron(problem: LTRProblem, G, shift):
     return jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2
 
 
+def _cayley_log_trace_kron(problem: LTRProblem, G, radius):
+    """`_cayley_log_trace_eig` by ``jax.hessian`` through `solve_lyapunov` (the fallback)."""
+    n = problem.A_aug.shape[0]
+    eye = jnp.eye(n, dtype=G.dtype)
+
+    def f(G):
+        M = closed_loop(problem, G) / radius
+        return jnp.log(jnp.trace(solve_lyapunov(jnp.linalg.solve(M - eye, M + eye), eye, check=False)))
+
+    value, grad = jax.value_and_grad(f)(G)
+    H = jax.hessian(f)(G).reshape(G.size, G.size)
+    return value, grad, 0.5 * (H + H.T)
+
+
 # --------------------------------------------------------------------------- public
 
 
@@ -250,8 +300,10 @@ def derivatives(
     Arguments:
         problem: the `LTRProblem`.
         G: the gain [N P_w].
-        terms: pairs (kind, shift), kind "cost" (J of the loop A_c + shift I)
-            or "log_trace" (log trace X of that loop).
+        terms: pairs (kind, parameter): "cost" (J of the loop A_c + shift I)
+            or "log_trace" (log trace X of that loop), with the shift; or
+            "cayley_log_trace" (the pole-magnitude barrier, log trace X_r of the
+            Cayley transform of A_c / radius), with the radius.
         solver: "auto" (eigen basis, Kronecker where the eigen basis is not
             accurate), "eig" or "kron" (see the module docstring).
         factor: `eigen_factor(closed_loop(problem, G))`, if the caller has it.
@@ -264,10 +316,10 @@ def derivatives(
         linear equations (the caller tests feasibility).
     """
     _check_solver(solver)
-    kron = {"cost": _cost_kron, "log_trace": _log_trace_kron}
-    eig = {"cost": _cost_eig, "log_trace": _log_trace_eig}
+    kron = {"cost": _cost_kron, "log_trace": _log_trace_kron, "cayley_log_trace": _cayley_log_trace_kron}
+    eig = {"cost": _cost_eig, "log_trace": _log_trace_eig, "cayley_log_trace": _cayley_log_trace_eig}
     if any(kind not in kron for kind, _ in terms):
-        raise ValueError(f"term kinds must be 'cost' or 'log_trace', got {[k for k, _ in terms]}")
+        raise ValueError(f"term kinds must be 'cost', 'log_trace' or 'cayley_log_trace', got {[k for k, _ in terms]}")
 
     def by_kron():
         return tuple(kron[kind](problem, G, shift) for kind, shift in terms)

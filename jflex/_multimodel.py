@@ -32,7 +32,7 @@ from . import _paper
 from ._batch import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
 from ._compensator import CompensatorStructure, closed_loop, ltr_cost, ltr_problem
 from ._dynamics import ArmModel, arm_model
-from ._linalg import lqr
+from ._linalg import lqr, spectral_abscissa
 from ._optimise import (
     _BARRIER_DEFAULTS,
     KKT_TOLERANCE,
@@ -182,10 +182,10 @@ def _schedule_kernel(q2, static):
         max_stages=opts["max_stages"],
     )
     G = st.G
-    abscissa = jnp.max(jnp.real(jnp.linalg.eigvals(closed_loop(problem, G))))
+    abscissa = spectral_abscissa(closed_loop(problem, G))
     feasible = abscissa < -margin * (1 - 1e-9)
     cost = jnp.where(abscissa < 0, ltr_cost(problem, jnp.where(abscissa < 0, G, G0), check=False), jnp.inf)
-    lqr_ok = jnp.max(jnp.real(jnp.linalg.eigvals(plant.A - plant.B @ K_full))) < 0
+    lqr_ok = spectral_abscissa(plant.A - plant.B @ K_full) < 0
     converged = lqr_ok & ok0 & feasible & (st.stationarity <= tol) & (st.iterations < opts["max_iterations"])
     return {
         "K_full": K_full,
@@ -449,7 +449,7 @@ def multi_model_design(
             raise RuntimeError("stabilising_start found no gain that meets the margin at every design configuration")
         start = CompensatorController(G0, structure)
     for problem, qi, pi in zip(problems, q2, payload):
-        alpha = float(np.max(np.linalg.eigvals(np.asarray(closed_loop(problem, start.G))).real))
+        alpha = float(spectral_abscissa(closed_loop(problem, start.G)))
         if not alpha < -margin:
             raise ValueError(
                 f"the start does not meet the margin {margin} at q2 = {qi:.4g}, payload {pi:.4g} "
@@ -464,7 +464,7 @@ def multi_model_design(
     st = _multi_model_run(objs, start.G, mu0, jnp.asarray(float(margin)), jnp.asarray(T), aggregate, opts)
     G = jnp.asarray(st.G)
     costs = np.array([float(ltr_cost(p, G, check=False)) for p in problems])
-    alphas = np.array([float(np.max(np.linalg.eigvals(np.asarray(closed_loop(p, G))).real)) for p in problems])
+    alphas = np.array([float(spectral_abscissa(closed_loop(p, G))) for p in problems])
     objective = float(np.sum(costs)) if aggregate == "sum" else float(T * np.log(np.sum(np.exp((costs - costs.max()) / T)))
                                                                        + costs.max())
     feasible = bool(np.all(alphas < -margin * (1 - 1e-9)))

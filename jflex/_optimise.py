@@ -130,31 +130,36 @@ def _autodiff_model(phi):
     return model
 
 
+def _factor_below(problem, G, bound):
+    """(eigen_factor of the closed loop at G, whether G is finite and every Re lambda < bound)."""
+    factor = eigen_factor(closed_loop(problem, G))
+    return factor, (jnp.max(factor.lam.real) < bound) & jnp.all(jnp.isfinite(G))
+
+
 def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
     """model(G, mu) -> (phi, grad, Hessian) of `_phi`, the same function (inf where infeasible).
 
-    Without the pole-magnitude barrier the derivatives are the closed forms of
-    `jflex._ltr_derivatives`: one eigendecomposition of the closed loop serves
-    the feasibility test, J and the barrier (``solver``, see
-    `jflex._ltr_derivatives.derivatives`); with it, ``jax.hessian`` through
-    `solve_lyapunov`.
+    The derivatives are the closed forms of `jflex._ltr_derivatives`: one
+    eigendecomposition of the closed loop serves the feasibility test, J, the
+    margin barrier and the pole-magnitude barrier (``solver``, see
+    `jflex._ltr_derivatives.derivatives`).
     """
-    if max_pole_magnitude is not None:
-        return _autodiff_model(lambda G, mu: _phi(obj, G, mu, formulation, margin, max_pole_magnitude))
+    # The terms of `_phi`: J (shifted: at the margin) and the barriers of `_barrier` times mu (shifted: at margin 0).
     terms = (("cost", margin),) if formulation == "shifted" else (("cost", 0.0), ("log_trace", margin))
+    if max_pole_magnitude is not None:
+        terms = terms + ((("log_trace", 0.0),) if formulation == "shifted" else ()) + (
+            ("cayley_log_trace", max_pole_magnitude),)
 
     def model(G, mu):
-        factor = eigen_factor(closed_loop(obj.problem, G))
-        ok = (jnp.max(factor.lam.real) < -margin) & jnp.all(jnp.isfinite(G))
+        factor, ok = _factor_below(obj.problem, G, -margin)
+        if max_pole_magnitude is not None:
+            ok = ok & (jnp.max(jnp.abs(factor.lam)) < max_pole_magnitude)
         # Infeasible points are mapped to the feasible G_safe before the solves (no NaN); their value is inf.
         Gs, factor = jax.lax.cond(ok, lambda: (G, factor),
                                   lambda: (obj.G_safe, eigen_factor(closed_loop(obj.problem, obj.G_safe))))
-        parts = derivatives(obj.problem, Gs, terms, solver=solver, factor=factor, skip_fallback=~ok)
-        if formulation == "shifted":
-            f, g, H = parts[0]
-        else:
-            (J, gJ, HJ), (b, gb, Hb) = parts
-            f, g, H = J + mu * b, gJ + mu * gb, HJ + mu * Hb
+        (f, g, H), *barriers = derivatives(obj.problem, Gs, terms, solver=solver, factor=factor, skip_fallback=~ok)
+        for b, gb, Hb in barriers:
+            f, g, H = f + mu * b, g + mu * gb, H + mu * Hb
         return jnp.where(ok & jnp.isfinite(f) & (f > 0), f, jnp.inf), g, H
 
     return model
@@ -451,8 +456,7 @@ def _stabilise_model(problems, c):
     """model of sum_i log trace X_c,i, (A_c,i(G) - c I) X + X (.)^T + I = 0: finite iff every alpha_i < c (mu unused)."""
 
     def one(problem, G, _mu):
-        factor = eigen_factor(closed_loop(problem, G))
-        ok = jnp.max(factor.lam.real) < c
+        factor, ok = _factor_below(problem, G, c)
         # At an infeasible trial point the derivatives are never used (its value is inf: rejected), and the
         # eigen-basis result is taken as it is (no Kronecker fallback there).
         (b, g, H), = derivatives(problem, G, (("log_trace", -c),), factor=factor, skip_fallback=~ok)

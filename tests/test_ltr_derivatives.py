@@ -62,18 +62,51 @@ def test_log_trace_derivatives_equal_autodiff(problem_and_start, shift, solver):
     assert _rel(H, jax.hessian(f)(G).reshape(G.size, G.size)) < 1e-10
 
 
+def _max_pole(problem, G):
+    return float(np.max(np.abs(np.linalg.eigvals(np.asarray(problem.A_aug - problem.B_aug @ G @ problem.C_aug)))))
+
+
+@pytest.mark.parametrize("bounded", [False, True])
 @pytest.mark.parametrize("formulation", ["margin", "shifted"])
-def test_phi_model_equals_autodiff_of_phi(problem_and_start, formulation):
-    # The optimiser's model is the exact (value, gradient, Hessian) of _phi, and inf where infeasible.
+def test_phi_model_equals_autodiff_of_phi(problem_and_start, formulation, bounded):
+    # The optimiser's model is the exact (value, gradient, Hessian) of _phi, and inf where infeasible;
+    # bounded: with the pole-magnitude barrier at 1.2 times the start's largest |pole|.
     problem, G = problem_and_start
+    bound = 1.2 * _max_pole(problem, G) if bounded else None
     obj = _Objective(problem, G)
     mu = 1e-2 * float(ltr_cost(problem, G, check=False))
-    closed = jax.jit(_phi_model(obj, formulation, MARGIN, None))
-    auto = jax.jit(_autodiff_model(lambda G, mu: _phi(obj, G, mu, formulation, MARGIN, None)))
+    closed = jax.jit(_phi_model(obj, formulation, MARGIN, bound))
+    auto = jax.jit(_autodiff_model(lambda G, mu: _phi(obj, G, mu, formulation, MARGIN, bound)))
     for a, b in zip(closed(G, mu), auto(G, mu)):
         assert _rel(a, b) < 1e-10
     # A gain that destabilises the loop (10x the start, sign flipped) has phi = inf.
     assert not np.isfinite(float(closed(-10.0 * G, mu)[0]))
+    if bounded:
+        # With the bound below the start's largest |pole|, the start itself is infeasible.
+        tight = jax.jit(_phi_model(obj, formulation, MARGIN, 0.9 * _max_pole(problem, G)))
+        assert not np.isfinite(float(tight(G, mu)[0]))
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("factor", [1.05, 3.0])
+def test_cayley_barrier_derivatives_equal_autodiff(problem_and_start, solver, factor):
+    # The pole-magnitude barrier log trace X_r of the Cayley transform of A_c / r, at r just above the
+    # start's largest |pole| (1.05: near the bound) and well above it, against jax.hessian through
+    # solve_lyapunov of the explicitly formed transform.
+    from jflex import solve_lyapunov
+
+    problem, G = problem_and_start
+    r = factor * _max_pole(problem, G)
+    eye = jnp.eye(problem.A_aug.shape[0])
+
+    def f(G):
+        M = (problem.A_aug - problem.B_aug @ G @ problem.C_aug) / r
+        return jnp.log(jnp.trace(solve_lyapunov(jnp.linalg.solve(M - eye, M + eye), eye, check=False)))
+
+    (b, g, H), = jax.jit(lambda G: derivatives(problem, G, (("cayley_log_trace", r),), solver=solver))(G)
+    assert abs(float(b) - float(f(G))) <= 1e-12 * abs(float(f(G)))
+    assert _rel(g, jax.grad(f)(G)) < 1e-10
+    assert _rel(H, jax.hessian(f)(G).reshape(G.size, G.size)) < 1e-9
 
 
 def test_eig_solve_residual_and_condition():
