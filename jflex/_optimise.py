@@ -20,15 +20,20 @@ Lyapunov equation of the Cayley transform of A_c / max_pole_magnitude (finite
 iff all poles lie inside that disc), is minimised for a decreasing sequence of
 mu by a trust-region Newton method with the exact Hessian (the closed forms of
 `jflex._ltr_derivatives`: one eigendecomposition of the closed loop per point,
-a Kronecker factorisation where that is not accurate; checked against
-jax.hessian through `solve_lyapunov` in the tests; with the pole-magnitude
-barrier, jax.hessian itself), in
-coordinates relative to the gains of each stage (the gains
-reach 1e4 to 1e7 at rho = 1e-6). Every trial point that violates the margin is
-rejected. The loop is driven from Python in compiled chunks of iterations
-(see `_trust_region_loop`); `_barrier_newton_run` runs the same body in a
+a Kronecker factorisation where that is not accurate; the pole-magnitude
+barrier through the Cayley transform in the same eigen basis; all checked
+against jax.hessian through `solve_lyapunov` in the tests), in coordinates
+relative to the gains of each stage (the gains reach 1e4 to 1e7 at
+rho = 1e-6). Every trial point that violates the margin is rejected. The loop
+is driven from Python in compiled chunks of iterations (see
+`_trust_region_loop`); `_barrier_newton_run` runs the same body in a
 `lax.while_loop` for callers that need it inside a compiled batch (the gain
 schedule and the multi-model design of `jflex._multimodel`).
+
+The default call (no G0) makes the runs of `DEFAULT_PORTFOLIO` from the
+default start and from `DEFAULT_STARTS` - 1 seeded perturbations of it
+(`perturbed_starts`), keeps the lowest J, and polishes it with a long run at
+the smallest barrier weights (`POLISH_OPTIONS`).
 
 Other methods, on the same barrier function and mu schedule (optax L-BFGS with
 backtracking line search, optax Adam) or on J itself (Moerder-Calise fixed
@@ -119,7 +124,10 @@ class _Objective(eqx.Module):
 
 
 def _autodiff_model(phi):
-    """model(G, mu) -> (phi, grad phi, Hessian (k, k)) by ``jax.value_and_grad`` and ``jax.hessian``."""
+    """model(G, mu) -> (phi, grad phi, Hessian (k, k)) by ``jax.value_and_grad`` and ``jax.hessian``.
+
+    The reference against which the tests check the closed forms of `_phi_model`.
+    """
     vg = jax.value_and_grad(phi)
     hess = jax.hessian(phi)
 
