@@ -353,9 +353,9 @@ class FastDesign(eqx.Module):
 #: to +15 1/s; stable only near q2 = 0). With rho = 1e-2 the loop linearised at rest
 #: is stable at every q2 in [-pi/2, 0] (abscissa -0.045 to -0.057 1/s), continuous and
 #: sampled at 1 ms (spectral radius 0.99995). Less loop-transfer recovery, more robustness.
-#: One start (no multi-start): the design the simulations were checked with.
+#: One start, one run (no multi-start, no polish): the design the simulations were checked with.
 SIMULATION_COMPENSATOR = dict(obs_indices=(1, 3), rho=1e-2, max_pole_magnitude=1000.0, rho_continuation=False,
-                              starts=1)
+                              starts=1, polish=False)
 
 
 def fast_design(system: FastSubsystem, compensator: bool = True, source: str = "user", **compensator_options) -> FastDesign:

@@ -34,6 +34,11 @@ The barrier is the same with L -> X, U -> -S_m B~ (A_s^T S_m + S_m A_s + I = 0)
 and no R term. Both use the symmetry of Q, R and X0~, which `jflex.ltr_problem`
 guarantees.
 
+The pole-magnitude barrier log trace X_r of the Cayley transform of A_c / r
+(`_cayley_log_trace_eig`) shares the same eigenvectors; its derivation is in
+that function's docstring. Its fallback (and its ``solver="kron"``) is
+``jax.hessian`` through `solve_lyapunov`, not a Kronecker factorisation.
+
 Kronecker solver (the reference, and the fallback). The Kronecker form of each
 operator is factored once (`jflex._linalg._kron_factor`) and shared by the
 primal, adjoint and p q tangent solves

@@ -9,7 +9,8 @@ solved to a KKT point measured in relative coordinates,
 
     kkt = min_{nu >= 0} max(|| G o (grad J + sum_i nu_i grad c_i) || / J, sum_i nu_i |c_i| / J),
 
-with c_i the spectral constraints near their bound (o: entrywise product). The default
+with c_i the spectral constraints near their bound (o: entrywise product; the
+minimum searched as `kkt_residual` says). The default
 method is an interior-point method: the log-barrier
 
     phi_mu(G) = J(G) + mu * B(G),   B = log trace X_m + [log trace X_r],
@@ -440,7 +441,7 @@ def perturbed_starts(
         The starts, shape (k, p, q) with 1 <= k <= n (k < n only if too many
         perturbations failed to stabilise).
     """
-    if not (isinstance(n, (int, np.integer)) and n >= 1):
+    if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1):
         raise ValueError(f"the number of starts must be an integer >= 1, got {n!r}")
     base = _check_gain(problem, G0)
     found = _perturbations(problem, base, 4 * n, seed=seed, spread=spread, target_abscissa=target_abscissa,
@@ -535,14 +536,17 @@ def kkt_residual(
 
     stationarity of the Lagrangian in relative coordinates and complementarity
     (nu_i c_i = 0), both relative to J. The constraints that may carry a
-    multiplier are the spectral ones within ``active_tol`` (relative) of their
-    bound: c = alpha(A_c) + margin (relative to the margin) and, if given,
-    c = (max |lambda| - max_pole_magnitude) / max_pole_magnitude. Their
+    multiplier are the spectral ones within ``active_tol`` of their bound
+    (relative to the bound): c = alpha(A_c) + margin (in 1 / time) and, if
+    given, c = (max |lambda| - max_pole_magnitude) / max_pole_magnitude. Their
     gradients come from the eigenvalue derivative (a simple rightmost eigenvalue
-    or conjugate pair); nu is fitted to stationarity by least squares over each
-    support (a point 3e-5 inside the margin, as the interior-point method leaves
-    it, gets its multiplier and pays nu |c| for it). With no such constraint
-    this is |G o grad J| / J.
+    or conjugate pair). The minimum is searched, not solved: for each support,
+    the least-squares multipliers of stationarity, scaled by t in (0, 1] on a
+    grid of 1000 (the maximum is convex along that ray), and nu = 0; so the
+    value is an upper bound of the stated minimum. An interior-point end point
+    3e-5 (in 1 / time, 0.3 % of the margin 0.01) inside the margin gets its
+    multiplier and pays nu |c| for it. With no such constraint this is
+    |G o grad J| / J.
 
     Returns:
         dict with ``kkt`` (the residual), ``stationarity`` (|G o grad J| / J),
@@ -566,12 +570,15 @@ def kkt_residual(
             idx = [i for i in range(len(fns)) if mask >> i & 1]
             nu_sub = np.linalg.lstsq(Acols[:, idx], -gx, rcond=None)[0]
             if np.all(nu_sub >= 0):
-                nu = np.zeros(len(fns))
-                nu[idx] = nu_sub
-                comp = float(nu @ values / J)
-                res = max(float(np.linalg.norm(gx + Acols @ nu) / J), comp)
-                if res < best["kkt"]:
-                    best = dict(kkt=res, complementarity=comp, nu=nu)
+                nu_ls = np.zeros(len(fns))
+                nu_ls[idx] = nu_sub
+                # max(stationarity, complementarity) is convex along t nu_ls, t in [0, 1]: a fine grid.
+                for t in np.linspace(0.0, 1.0, 1001)[1:]:
+                    nu = t * nu_ls
+                    comp = float(nu @ values / J)
+                    res = max(float(np.linalg.norm(gx + Acols @ nu) / J), comp)
+                    if res < best["kkt"]:
+                        best = dict(kkt=res, complementarity=comp, nu=nu)
     return dict(kkt=best["kkt"], stationarity=stationarity, complementarity=best["complementarity"],
                 multipliers=dict(zip(names, best["nu"].tolist())), active=names)
 
@@ -591,6 +598,7 @@ class CompensatorDesign(eqx.Module):
             |G o (grad J + nu grad c)| / J and complementarity nu |c| / J
             (|G o grad J| / J when no constraint is near its bound).
         stationarity: |G o grad J| / J.
+        complementarity: sum nu_i |c_i| / J at the multipliers of ``grad_norm``.
         iterations: iterations of the method.
         wall_time_s: wall-clock time of the call (including compilation).
         converged: whether grad_norm <= tol with a feasible G.
@@ -600,7 +608,13 @@ class CompensatorDesign(eqx.Module):
         max_pole: max |lambda(A_c)|.
         multipliers: the KKT multipliers of the active constraints.
         cost_check: the independent check of the cost (two solvers, residuals).
-        history: per-stage (mu, cost) or per-iteration costs (method dependent).
+        history: method dependent: for barrier-newton a dict (``final_mu``,
+            ``inner_stationarity``, ``continuation`` stages; with several runs
+            ``runs`` (start, plan, cost, iterations of each; starts counted from
+            0, the given start) and ``best_run``; ``polish``; ``iterates`` if
+            recorded); for optax the (mu, cost) of each stage; for
+            Moerder-Calise the costs of the iterations (with several starts:
+            a dict with that ``trace``, ``runs`` and ``best_run``).
         structure: the problem's `CompensatorStructure` (so that the design alone
             defines the controller, e.g. for `jflex.sweep`).
     """
@@ -611,6 +625,7 @@ class CompensatorDesign(eqx.Module):
     cost: float
     grad_norm: float
     stationarity: float
+    complementarity: float
     iterations: int
     wall_time_s: float
     converged: bool
@@ -662,6 +677,7 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
     parts.extend(notes)
     return CompensatorDesign(
         N=N, P_w=P_w, G=G, cost=float(cost), grad_norm=float(kkt["kkt"]), stationarity=float(kkt["stationarity"]),
+        complementarity=float(kkt["complementarity"]),
         iterations=int(iterations), wall_time_s=time.perf_counter() - t0, converged=bool(converged),
         message="; ".join(parts), method=method, formulation=formulation, stability_margin=float(margin),
         max_pole_magnitude=max_pole_magnitude, rho=float(problem.rho), spectral_abscissa=alpha, max_pole=rad,
@@ -869,10 +885,10 @@ def _resolve_polish(polish, method, G0_given):
     return bool(polish)
 
 
-def _resolve_starts(starts, G0_given):
-    """The number of starting points for ``starts=None``: `DEFAULT_STARTS` without G0, else 1."""
+def _resolve_starts(starts, method, G0_given):
+    """The number of starting points for ``starts=None``: `DEFAULT_STARTS` for barrier-newton without G0, else 1."""
     if starts is None:
-        return 1 if G0_given else DEFAULT_STARTS
+        return DEFAULT_STARTS if method == "barrier-newton" and not G0_given else 1
     if not (isinstance(starts, (int, np.integer)) and not isinstance(starts, bool) and starts >= 1):
         raise ValueError(f"starts must be an integer >= 1, got {starts!r}")
     return int(starts)
@@ -972,8 +988,8 @@ def design_compensator(
             1, 1e-1, ... (decades down to the problem's rho), False for none,
             or "portfolio": the runs of `DEFAULT_PORTFOLIO` from the same start
             (plain Newton and the decades, each at mu0 = 1e-4 J0 and at
-            1e-2 J0), keeping the lowest J (every run's cost in ``message``
-            and ``history["runs"]``). Default (None): "portfolio" when G0 is
+            1e-2 J0), keeping the lowest J (every run's cost in
+            ``history["runs"]``, and in ``message`` for one start). Default (None): "portfolio" when G0 is
             None and the method is barrier-newton, False otherwise. The runs
             end in different valleys (paper problem (2, 2), 16 starts: plain
             at 1e-2 J0 reaches J 14.50-15.07 from 9 of them, the continuation
@@ -987,7 +1003,8 @@ def design_compensator(
             or the default start) and ``starts - 1`` seeded log-normal
             perturbations of it (`perturbed_starts`), each run with every run
             of the plan above, keeping the lowest J over all. Default (None):
-            `DEFAULT_STARTS` (5) when G0 is None, 1 otherwise. From one start
+            `DEFAULT_STARTS` (5) for barrier-newton when G0 is None, 1
+            otherwise. From one start
             the lowest known minimum is often missed (paper problem (2, 2):
             the default start's four runs end at J 16.02 to 24.1, the best
             runs from its four perturbations at 15.99, 14.59, 14.57 and
@@ -995,8 +1012,11 @@ def design_compensator(
             all runs, ``history["runs"]`` lists each run's start and cost.
         start_seed: the seed of the perturbed starts.
         polish: barrier-newton only: after all runs, one more run from the
-            best end point at the small barrier weights (`POLISH_OPTIONS`),
-            kept if its J is not higher. Default (None): True when G0 is None.
+            best end point at the small barrier weights (`POLISH_OPTIONS`,
+            which replace the call's mu0, max_inner and max_iterations for
+            it), kept if its J is not higher. Default (None): True when G0 is
+            None. With ``record_iterates`` its iterates are recorded even if
+            it is not kept.
         record_iterates: barrier-newton only: keep every iterate, as
             ``history["iterates"]``, a list of (seconds since the call began, G)
             (for time-to-target benchmarks; the costs are not evaluated during
@@ -1024,7 +1044,7 @@ def design_compensator(
     rhos = _continuation_rhos(problem, method, rho_continuation)
     if record_iterates and method != "barrier-newton":
         raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
-    n_starts = _resolve_starts(starts, G0_given)
+    n_starts = _resolve_starts(starts, method, G0_given)
     do_polish = _resolve_polish(polish, method, G0_given)
     notes = []
     if G0 is None:
@@ -1060,6 +1080,7 @@ def design_compensator(
     on_chunk = record if record_iterates else None
     plans = _portfolio_runs(rho_continuation, rhos, options) if method == "barrier-newton" else [((), options)]
     runs = []  # one dict per (start, plan), in the order they ran
+    obj0 = _Objective(problem, jnp.asarray(G0))
     n_started = 0
     for i, S in enumerate(start_points):
         S = jnp.asarray(S)
@@ -1078,10 +1099,14 @@ def design_compensator(
             runs.append(dict(start=i, plan=plan, options=run_options, G=G, iterations=its, notes=more, history=hist))
     # The runs are compared on the objective they minimise (J of the shifted loop for "shifted").
     shift = margin if formulation == "shifted" else 0.0
-    costs = [float(ltr_cost(problem, run["G"], shift=shift, check=False)) for run in runs]
+    costs = [float(ltr_cost(problem, run["G"], shift=shift, check=False))
+             if bool(_feasible(obj0, run["G"], margin, max_pole_magnitude)) else np.inf for run in runs]
     best = int(np.argmin(np.nan_to_num(costs, nan=np.inf)))
     G, history = runs[best]["G"], runs[best]["history"]
     iterations = sum(run["iterations"] for run in runs)
+    if n_started < n_starts:
+        notes.append(f"only {n_started - 1} of the {n_starts - 1} perturbed starts were found "
+                     f"(4 x {n_starts} perturbations tried)")
     if len(runs) > 1:
         word = _word_of(formulation)
 
@@ -1099,14 +1124,14 @@ def design_compensator(
             notes.append(f"best of {len(runs)} runs ({len(plans)} from each of {n_started} starts: the start and "
                          f"{n_started - 1} seeded log-normal perturbations of it, seed {start_seed}): lowest "
                          f"{word} per start " + ", ".join(f"{c:.6g}" for c in lowest)
-                         + f"; kept start {runs[best]['start'] + 1} ({describe(runs[best])})")
+                         + f"; kept start {runs[best]['start']} (0: the given start; {describe(runs[best])})")
         table = [dict(start=r["start"], cost=c, iterations=r["iterations"],
                       **(dict(rho_continuation=bool(r["plan"]), mu0=float(_barrier_options(r["options"])["mu0"]))
                          if method == "barrier-newton" else {}))
                  for r, c in zip(runs, costs)]
         history = dict(history if isinstance(history, dict) else dict(trace=history), runs=table, best_run=best)
     notes.extend(runs[best]["notes"])
-    if do_polish:
+    if do_polish and np.isfinite(costs[best]):
         # The best end point of a run is often far from stationary (the barrier schedule ended with the inner
         # iterations cut at max_inner): a long run at the small barrier weights continues from it.
         polish_options = {**options, **POLISH_OPTIONS}

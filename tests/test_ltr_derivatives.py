@@ -87,12 +87,13 @@ def test_phi_model_equals_autodiff_of_phi(problem_and_start, formulation, bounde
         assert not np.isfinite(float(tight(G, mu)[0]))
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("factor", [1.05, 3.0])
-def test_cayley_barrier_derivatives_equal_autodiff(problem_and_start, solver, factor):
-    # The pole-magnitude barrier log trace X_r of the Cayley transform of A_c / r, at r just above the
-    # start's largest |pole| (1.05: near the bound) and well above it, against jax.hessian through
-    # solve_lyapunov of the explicitly formed transform.
+def test_cayley_barrier_derivatives_equal_autodiff(problem_and_start, factor):
+    # The closed form of the pole-magnitude barrier log trace X_r of the Cayley transform of A_c / r,
+    # at r just above the start's largest |pole| (1.05: near the bound) and well above it, against
+    # jax.hessian through solve_lyapunov of the explicitly formed transform (which is also the
+    # "kron" fallback of this term, so only "eig" is compared here).
+    solver = "eig"
     from jflex import solve_lyapunov
 
     problem, G = problem_and_start

@@ -104,7 +104,8 @@ def test_kkt_residual_uses_the_margin_multiplier(paper_problem, default_design):
     nu = out["multipliers"]["margin"]
     c = abs(_abscissa(paper_problem, d.G) + MARGIN)
     assert out["complementarity"] == pytest.approx(nu * c / d.cost, rel=1e-6, abs=1e-300)
-    assert out["kkt"] >= out["complementarity"]
+    # Here the multiplier is used: it lowers the residual below the plain relative stationarity.
+    assert nu > 0 and out["kkt"] < out["stationarity"]
 
 
 def test_moerder_calise_decreases_and_keeps_margin(paper_problem, start):
@@ -236,8 +237,9 @@ def test_polish_continues_from_the_best_point(paper_problem, start):
     assert pol["cost_before"] == pytest.approx(plain.cost, rel=1e-9)
     assert 0 < pol["iterations"] <= POLISH_OPTIONS["max_iterations"]
     assert d.iterations == plain.iterations + pol["iterations"]
-    assert d.cost <= plain.cost * (1 + 1e-9)
-    assert d.cost == pytest.approx(pol["cost_after"] if pol["kept"] else plain.cost, rel=1e-9)
+    # After 30 iterations the run is far from its end: the polish lowers J and is kept.
+    assert pol["kept"] and pol["cost_after"] < pol["cost_before"] * (1 - 1e-3)
+    assert d.cost == pytest.approx(pol["cost_after"], rel=1e-9)
     assert "polish" in d.message
     with pytest.raises(ValueError, match="polish"):
         design_compensator(paper_problem, "lbfgs", start, polish=True)
@@ -247,13 +249,14 @@ def test_default_call_resolution():
     # Without G0 the default call is multi-start (DEFAULT_STARTS) and polished; with G0, one start, no polish.
     from jflex._optimise import DEFAULT_STARTS, _resolve_polish, _resolve_starts
 
-    assert _resolve_starts(None, False) == DEFAULT_STARTS == 5
-    assert _resolve_starts(None, True) == 1 and _resolve_starts(3, True) == 3
+    assert _resolve_starts(None, "barrier-newton", False) == DEFAULT_STARTS == 5
+    assert _resolve_starts(None, "barrier-newton", True) == 1 and _resolve_starts(3, "barrier-newton", True) == 3
+    assert _resolve_starts(None, "lbfgs", False) == 1  # the other methods: one start unless asked
     assert _resolve_polish(None, "barrier-newton", False) and not _resolve_polish(None, "barrier-newton", True)
     assert not _resolve_polish(None, "lbfgs", False)
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="starts"):
-            _resolve_starts(bad, False)
+            _resolve_starts(bad, "barrier-newton", False)
 
 
 def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_problem, start):
