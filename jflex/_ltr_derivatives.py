@@ -145,6 +145,13 @@ def _pair_hessian(beta, eta, nu, gamma, F):
     return 2.0 * (T + T.T)
 
 
+def cayley_transform(A: Float[Array, "n n"], radius) -> Float[Array, "n n"]:
+    """(M - I)^-1 (M + I), M = A / radius: Hurwitz iff every eigenvalue of A lies inside |lambda| < radius."""
+    M = A / radius
+    eye = jnp.eye(A.shape[0], dtype=A.dtype)
+    return jnp.linalg.solve(M - eye, M + eye)
+
+
 # --------------------------------------------------------------------------- eigen basis
 
 
@@ -163,19 +170,31 @@ def _cost_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
     return (jnp.trace(Qt @ L), 2.0 * U.T @ LCt, 0.5 * (H + H.T)), jnp.maximum(rL, rS)
 
 
-def _log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
-    B, C = problem.B_aug, problem.C_aug
+def _trace_parts(factor: EigenFactor, B, C, shift):
+    """trace X, A_s X + X A_s^T + I = 0, with its gradient and Hessian along dA = -B E C (before the log).
+
+    Returns:
+        (X, S_m the adjoint solution, trace X, gradient (p, q), Hessian (p q, p q), relative residual).
+    """
     eye = jnp.eye(B.shape[0], dtype=B.dtype)
     X, rX = _eig_solve(factor, eye, shift=shift)
     Sm, rS = _eig_solve(factor, eye, shift=shift, transpose=True)
-    T = jnp.trace(X)
     XCt = X @ C.T
     U = -Sm @ B
-    gT = 2.0 * U.T @ XCt
     V, W = factor.V, factor.Vinv
     HT = _pair_hessian(W @ B, W @ XCt, V.T @ U, V.T @ C.T, _inverse_sums(factor, shift))
+    return X, Sm, jnp.trace(X), 2.0 * U.T @ XCt, HT, jnp.maximum(rX, rS)
+
+
+def _log_of_trace(T, gT, HT):
+    """(log T, its gradient, its Hessian) from T and the gradient and Hessian of T."""
     gv = gT.ravel()
-    return (jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2), jnp.maximum(rX, rS)
+    return jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2
+
+
+def _log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
+    _, _, T, gT, HT, residual = _trace_parts(factor, problem.B_aug, problem.C_aug, shift)
+    return _log_of_trace(T, gT, HT), residual
 
 
 def _cayley_log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, radius):
@@ -193,25 +212,15 @@ def _cayley_log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, radius):
     """
     B, C = problem.B_aug, problem.C_aug
     p, q = G.shape
-    n = B.shape[0]
-    eye = jnp.eye(n, dtype=B.dtype)
+    eye = jnp.eye(B.shape[0], dtype=B.dtype)
     N = jnp.linalg.solve(factor.A / radius - eye, eye)
     cay = EigenFactor(eye + 2.0 * N, (factor.lam + radius) / (factor.lam - radius), factor.V, factor.Vinv)
-    X, rX = _eig_solve(cay, eye)
-    Sm, rS = _eig_solve(cay, eye, transpose=True)
-    B_eff, C_eff = -(2.0 / radius) * N @ B, C @ N
-    T = jnp.trace(X)
-    XCt = X @ C_eff.T
-    U = -Sm @ B_eff
-    gT = 2.0 * U.T @ XCt
-    V, W = factor.V, factor.Vinv
-    HT = _pair_hessian(W @ B_eff, W @ XCt, V.T @ U, V.T @ C_eff.T, _inverse_sums(cay, 0.0))
+    C_eff = C @ N
+    X, Sm, T, gT, HT, residual = _trace_parts(cay, -(2.0 / radius) * N @ B, C_eff, 0.0)
     P, Z = C_eff @ X @ Sm @ N @ B, C_eff @ B
     extra = jnp.einsum("ja,bi->ijab", P, Z) + jnp.einsum("bi,ja->ijab", P, Z)
     HT = HT + (4.0 / radius**2) * extra.reshape(p * q, p * q)
-    HT = 0.5 * (HT + HT.T)
-    gv = gT.ravel()
-    return (jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2), jnp.maximum(rX, rS)
+    return _log_of_trace(T, gT, 0.5 * (HT + HT.T)), residual
 
 
 # --------------------------------------------------------------------------- Kronecker
@@ -264,19 +273,15 @@ def _log_trace_kron(problem: LTRProblem, G, shift):
     dX = _kron_solve(factor, dA @ X + X @ dAt)
     dSm = _kron_solve(factor, dAt @ Sm + Sm @ dA, transpose=True)
     HT = (-2.0 * B.T @ (dSm @ XCt + Sm @ dX @ C.T)).reshape(G.size, G.size)
-    HT = 0.5 * (HT + HT.T)
-    gv = gT.ravel()
-    return jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2
+    return _log_of_trace(T, gT, 0.5 * (HT + HT.T))
 
 
 def _cayley_log_trace_kron(problem: LTRProblem, G, radius):
     """`_cayley_log_trace_eig` by ``jax.hessian`` through `solve_lyapunov` (the fallback)."""
-    n = problem.A_aug.shape[0]
-    eye = jnp.eye(n, dtype=G.dtype)
+    eye = jnp.eye(problem.A_aug.shape[0], dtype=G.dtype)
 
     def f(G):
-        M = closed_loop(problem, G) / radius
-        return jnp.log(jnp.trace(solve_lyapunov(jnp.linalg.solve(M - eye, M + eye), eye, check=False)))
+        return jnp.log(jnp.trace(solve_lyapunov(cayley_transform(closed_loop(problem, G), radius), eye, check=False)))
 
     value, grad = jax.value_and_grad(f)(G)
     H = jax.hessian(f)(G).reshape(G.size, G.size)

@@ -65,7 +65,7 @@ from ._compensator import (
     moerder_calise_gain,
 )
 from ._linalg import solve_lyapunov, spectral_abscissa
-from ._ltr_derivatives import derivatives, eigen_factor
+from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -95,9 +95,7 @@ def _barrier(problem, G, margin, max_pole_magnitude):
     X = solve_lyapunov(Ac + margin * eye, eye, check=False)
     b = jnp.log(jnp.trace(X))
     if max_pole_magnitude is not None:
-        M = Ac / max_pole_magnitude
-        cayley = jnp.linalg.solve(M - eye, M + eye)  # Hurwitz iff all |lambda(M)| < 1
-        b = b + jnp.log(jnp.trace(solve_lyapunov(cayley, eye, check=False)))
+        b = b + jnp.log(jnp.trace(solve_lyapunov(cayley_transform(Ac, max_pole_magnitude), eye, check=False)))
     return b
 
 
@@ -441,12 +439,17 @@ def perturbed_starts(
         The starts, shape (k, p, q) with 1 <= k <= n (k < n only if too many
         perturbations failed to stabilise).
     """
-    if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1):
-        raise ValueError(f"the number of starts must be an integer >= 1, got {n!r}")
+    n = _check_start_count(n)
     base = _check_gain(problem, G0)
     found = _perturbations(problem, base, 4 * n, seed=seed, spread=spread, target_abscissa=target_abscissa,
                            max_pole_magnitude=max_pole_magnitude)
     return jnp.asarray(np.stack([np.asarray(base)] + list(itertools.islice(found, n - 1))))
+
+
+def _check_start_count(n):
+    if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1):
+        raise ValueError(f"starts must be an integer >= 1, got {n!r}")
+    return int(n)
 
 
 def _perturbations(problem, base, tries, *, seed, spread, target_abscissa, max_pole_magnitude):
@@ -573,12 +576,12 @@ def kkt_residual(
                 nu_ls = np.zeros(len(fns))
                 nu_ls[idx] = nu_sub
                 # max(stationarity, complementarity) is convex along t nu_ls, t in [0, 1]: a fine grid.
-                for t in np.linspace(0.0, 1.0, 1001)[1:]:
-                    nu = t * nu_ls
-                    comp = float(nu @ values / J)
-                    res = max(float(np.linalg.norm(gx + Acols @ nu) / J), comp)
-                    if res < best["kkt"]:
-                        best = dict(kkt=res, complementarity=comp, nu=nu)
+                t = np.linspace(0.0, 1.0, 1001)[1:]
+                comp = t * float(nu_ls @ values) / J
+                res = np.maximum(np.linalg.norm(gx[:, None] + np.outer(Acols @ nu_ls, t), axis=0) / J, comp)
+                k = int(np.argmin(res))
+                if res[k] < best["kkt"]:
+                    best = dict(kkt=float(res[k]), complementarity=float(comp[k]), nu=t[k] * nu_ls)
     return dict(kkt=best["kkt"], stationarity=stationarity, complementarity=best["complementarity"],
                 multipliers=dict(zip(names, best["nu"].tolist())), active=names)
 
@@ -872,6 +875,11 @@ def _resolve_rho_continuation(rho_continuation, method, G0_given):
 POLISH_OPTIONS = dict(mu0=1e-8, max_inner=300, max_iterations=900)
 
 
+def _history_dict(history):
+    """A run's history as a dict (the list of an optax or Moerder-Calise run becomes its ``trace``)."""
+    return history if isinstance(history, dict) else dict(trace=history)
+
+
 def _word_of(formulation):
     return "J of the shifted loop" if formulation == "shifted" else "J"
 
@@ -889,9 +897,7 @@ def _resolve_starts(starts, method, G0_given):
     """The number of starting points for ``starts=None``: `DEFAULT_STARTS` for barrier-newton without G0, else 1."""
     if starts is None:
         return DEFAULT_STARTS if method == "barrier-newton" and not G0_given else 1
-    if not (isinstance(starts, (int, np.integer)) and not isinstance(starts, bool) and starts >= 1):
-        raise ValueError(f"starts must be an integer >= 1, got {starts!r}")
-    return int(starts)
+    return _check_start_count(starts)
 
 
 def _portfolio_runs(rho_continuation, rhos, options):
@@ -1046,9 +1052,12 @@ def design_compensator(
         raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
     n_starts = _resolve_starts(starts, method, G0_given)
     do_polish = _resolve_polish(polish, method, G0_given)
+    if method == "moerder-calise" and formulation != "margin":
+        raise ValueError("moerder-calise runs on the margin formulation only")
+    start_abscissa = -max(5 * margin, 0.05)  # of the default start and of the perturbed starts
     notes = []
     if G0 is None:
-        G0, ok = stabilising_start(problem, target_abscissa=-max(5 * margin, 0.05))
+        G0, ok = stabilising_start(problem, target_abscissa=start_abscissa)
         if not ok:
             raise RuntimeError("stabilising_start failed to find a gain with the required margin")
         notes.append("start: stabilising_start from G = 0")
@@ -1064,10 +1073,8 @@ def design_compensator(
     # The perturbed starts are made one at a time, after the runs from the starts before them (so that
     # the first run's iterates are timed from the call, as a single-start call's are).
     perturbations = _perturbations(problem, G0, 4 * n_starts, seed=start_seed, spread=START_SPREAD,
-                                   target_abscissa=-max(5 * margin, 0.05), max_pole_magnitude=max_pole_magnitude)
+                                   target_abscissa=start_abscissa, max_pole_magnitude=max_pole_magnitude)
     start_points = itertools.islice(itertools.chain([G0], perturbations), n_starts)
-    if method == "moerder-calise" and formulation != "margin":
-        raise ValueError("moerder-calise runs on the margin formulation only")
     iterates = []
 
     def record(began, Gs, ran):
@@ -1129,7 +1136,7 @@ def design_compensator(
                       **(dict(rho_continuation=bool(r["plan"]), mu0=float(_barrier_options(r["options"])["mu0"]))
                          if method == "barrier-newton" else {}))
                  for r, c in zip(runs, costs)]
-        history = dict(history if isinstance(history, dict) else dict(trace=history), runs=table, best_run=best)
+        history = dict(_history_dict(history), runs=table, best_run=best)
     notes.extend(runs[best]["notes"])
     if do_polish and np.isfinite(costs[best]):
         # The best end point of a run is often far from stationary (the barrier schedule ended with the inner
@@ -1145,7 +1152,7 @@ def design_compensator(
         if kept:
             G = Gp
             notes.extend(more)
-        history = dict(history if isinstance(history, dict) else dict(trace=history),
+        history = dict(_history_dict(history),
                        polish=dict(cost_before=costs[best], cost_after=cost_p, iterations=its, kept=kept))
     if record_iterates:
         history["iterates"] = iterates
