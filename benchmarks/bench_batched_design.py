@@ -14,7 +14,7 @@ and is optimised from the same warm start (the stabilising start at q2 = 0):
 Reported: designs per second for the fixed budget, the costs each reaches, how
 many elements converged (relative stationarity <= 1e-6), and the time jflex
 needs until every timed element is at or below the reference's final cost
-(the smallest budget of a ladder 1, 2, 3, 5, ..., 100, 150, 200, 300, 500, 1000 iterations that gets
+(the smallest budget of a ladder 1, 2, 3, 5, ..., 100, 110, ..., 150, 200, 300, 500, 1000 iterations that gets
 there, each budget a separate timed call). Compile time apart.
 
     python benchmarks/bench_batched_design.py [--n 64] [--reference-n 8] [--iterations 30]
@@ -31,7 +31,7 @@ import time
 import jax
 import numpy as np
 from bench_optimisers import assess, scipy_reference
-from bench_sweep import write_tables
+from bench_sweep import time_best, write_tables
 
 import jflex
 from jflex._compensator import CompensatorStructure, ltr_problem
@@ -39,7 +39,7 @@ from jflex._multimodel import gain_schedule
 from jflex._optimise import stabilising_start
 from jflex._sweep import CompensatorController
 
-BUDGET_LADDER = (1, 2, 3, 5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 500, 1000)
+BUDGET_LADDER = (1, 2, 3, 5, 10, 20, 30, 50, 75, 100, 110, 120, 130, 140, 150, 200, 300, 500, 1000)
 
 
 def main(argv=None):
@@ -48,6 +48,7 @@ def main(argv=None):
     ap.add_argument("--reference-n", type=int, default=8)
     ap.add_argument("--iterations", type=int, default=30, help="Newton iterations in all (jflex)")
     ap.add_argument("--reference-maxiter", type=int, default=200, help="BFGS iterations per barrier stage (reference)")
+    ap.add_argument("--repeats", type=int, default=2, help="timed repeats of each call and of the reference loop (best kept)")
     args = ap.parse_args(argv)
     params = jflex.ArmParams.paper_mu()
     model = jflex.arm_model(params)
@@ -61,9 +62,7 @@ def main(argv=None):
     t = time.perf_counter()
     gain_schedule(model, grid, start, max_iterations=1)  # compile (+ one iteration per element)
     compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    sched = gain_schedule(model, grid, start, max_iterations=args.iterations)
-    jflex_s = time.perf_counter() - t
+    jflex_s, sched = time_best(lambda: gain_schedule(model, grid, start, max_iterations=args.iterations), args.repeats)
 
     ref_idx = np.linspace(0, args.n - 1, min(args.reference_n, args.n)).round().astype(int)
     problems = []
@@ -71,17 +70,15 @@ def main(argv=None):
         plant = jflex.fast_subsystem(model, float(grid[i]))
         K = jflex.full_state_design(plant).K
         problems.append(ltr_problem(plant.A, plant.B, plant.C, K, (1, 3), 1e-6))
-    t = time.perf_counter()
-    ref_gains = [scipy_reference(pr, np.asarray(G0), maxiter=args.reference_maxiter)[0] for pr in problems]
-    ref_s_per = (time.perf_counter() - t) / len(ref_idx)
+    ref_s, ref_gains = time_best(lambda: [scipy_reference(pr, np.asarray(G0), maxiter=args.reference_maxiter)[0]
+                                          for pr in problems], args.repeats)
+    ref_s_per = ref_s / len(ref_idx)
     assessed = [assess(pr, G) for pr, G in zip(problems, ref_gains)]  # (J, KKT, success, MC test) each
     ref_costs = np.array([a[0] for a in assessed])
     ref_stat = [a[1] for a in assessed]
     reach_s, reach_budget, ladder = float("nan"), None, []
     for budget in BUDGET_LADDER:
-        t = time.perf_counter()
-        trial = gain_schedule(model, grid, start, max_iterations=budget)
-        elapsed = time.perf_counter() - t
+        elapsed, trial = time_best(lambda: gain_schedule(model, grid, start, max_iterations=budget), args.repeats)
         below = np.asarray(trial.cost)[ref_idx] <= ref_costs * (1 + 1e-9)
         print(f"budget {budget}: {elapsed:.2f} s, {int(below.sum())}/{len(ref_idx)} at or below the reference", flush=True)
         ladder.append(f"{budget}: {elapsed:.1f} s, {int(below.sum())}/{len(ref_idx)}")
@@ -105,7 +102,7 @@ def main(argv=None):
         "call with the same shapes and a 1-iteration budget (the budget is a traced argument, no recompilation).",
         f"reference: scipy BFGS per barrier stage (bench_optimisers.scipy_reference, at most "
         f"{args.reference_maxiter} iterations each), run to its end, timed on {len(ref_idx)} of the q2 values, "
-        "throughput per design extrapolated.",
+        f"throughput per design extrapolated; every wall time is the best of {args.repeats} runs (jflex and the reference).",
         "to reference cost: the smallest budget of the ladder " + ", ".join(map(str, BUDGET_LADDER)) + " at which "
         "every timed element's J is at most the reference's final J there; its wall time for all n elements; "
         "speed-up = the reference loop's extrapolated time for n designs over it.",

@@ -4,8 +4,8 @@ Runs unchanged on CPU or GPU (whatever ``jax.devices()`` gives; the batch is
 sharded over all of them). For each batch size: the first call (compile + run)
 and the best of repeats of the compiled call, and the time per element.
 
-    python benchmarks/bench_scaling.py [--sweep-sizes 1,4,16,64,256,1024,4096] [--design-sizes 1,4,16,64]
-                                       [--design-iterations 20] [--repeats 2]
+    python benchmarks/bench_scaling.py [--sweep-sizes 1,4,16,64,256,1024,4096] [--design-sizes 1,4,16,64,256,1024,4096]
+                                       [--design-iterations 10] [--repeats 2]
 
 Writes benchmarks/results/bench_scaling.{csv,md}.
 """
@@ -41,8 +41,8 @@ def timed(fn, repeats):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sweep-sizes", default="1,4,16,64,256,1024,4096")
-    ap.add_argument("--design-sizes", default="1,4,16,64")
-    ap.add_argument("--design-iterations", type=int, default=20)
+    ap.add_argument("--design-sizes", default="1,4,16,64,256,1024,4096")
+    ap.add_argument("--design-iterations", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args(argv)
     model = jflex.arm_model(jflex.ArmParams.paper_mu())
