@@ -58,29 +58,33 @@ class Face:
         # beta = W^-1 B~, gamma = C~ W: d lambda_k along dG = E is -(beta E gamma)_kk.
         return lam, np.linalg.solve(W, self.B), self.C @ W
 
-    def eigenvalue_derivatives(self, lam, beta, gamma, k):
-        """(d lambda_k / dG (p, q), d2 lambda_k / dG2 (p q, p q)), complex, for a simple lambda_k."""
+    def eigenvalue_derivatives(self, lam, beta, gamma, k, second=True):
+        """(d lambda_k / dG (p, q), d2 lambda_k / dG2 (p q, p q) or None), complex, for a simple lambda_k."""
+        gradient = -np.outer(beta[k], gamma[:, k])
+        if not second:
+            return gradient, None
         w = np.zeros(lam.size, complex)
         others = np.arange(lam.size) != k
         w[others] = 1.0 / (lam[k] - lam[others])
         X = (beta[k][None, :, None] * gamma.T[:, None, :]).reshape(lam.size, -1)  # X_j[ab] = beta_ka gamma_bj
         Y = (beta[:, :, None] * gamma[:, k][None, None, :]).reshape(lam.size, -1)  # Y_j[cd] = beta_jc gamma_dk
         H = X.T @ (w[:, None] * Y)
-        return -np.outer(beta[k], gamma[:, k]), H + H.T
+        return gradient, H + H.T
 
-    def constraints(self, G):
-        """[(c, grad c (flat), Hessian of c)] of c_m = Re lambda_m + margin and c_f = (|lambda_f| - bound) / bound."""
+    def constraints(self, G, second=True):
+        """[(c, grad c (flat), Hessian of c or None)] of c_m = Re lambda_m + margin and c_f = (|lambda_f| - bound) / bound."""
         lam, beta, gamma = self.eigen(G)
         km = int(np.argmax(lam.real + 1e-12 * lam.imag))
         kf = int(np.argmax(np.abs(lam) + 1e-12 * lam.imag))
         out = []
-        g, H = self.eigenvalue_derivatives(lam, beta, gamma, km)
-        out.append((lam[km].real + self.margin, g.real.ravel(), H.real))
-        g, H = self.eigenvalue_derivatives(lam, beta, gamma, kf)
+        g, H = self.eigenvalue_derivatives(lam, beta, gamma, km, second)
+        out.append((lam[km].real + self.margin, g.real.ravel(), None if H is None else H.real))
+        g, H = self.eigenvalue_derivatives(lam, beta, gamma, kf, second)
         g, r = g.ravel(), abs(lam[kf])
         d1 = (np.conj(lam[kf]) * g).real / r
-        d2 = (np.outer(np.conj(g), g).real + (np.conj(lam[kf]) * H).real) / r - np.outer(d1, d1) / r
-        out.append(((r - self.bound) / self.bound, d1 / self.bound, d2 / self.bound))
+        d2 = None if H is None else (
+            (np.outer(np.conj(g), g).real + (np.conj(lam[kf]) * H).real) / r - np.outer(d1, d1) / r) / self.bound
+        out.append(((r - self.bound) / self.bound, d1 / self.bound, d2))
         return out
 
     def values(self, G):
@@ -91,7 +95,7 @@ class Face:
         """Newton steps (least-norm, relative coordinates) onto c = target."""
         target = np.asarray(target)
         for _ in range(steps):
-            cons = self.constraints(G)
+            cons = self.constraints(G, second=False)
             c = np.array([ci for ci, _, _ in cons])
             if np.all(np.abs(c - target) < 1e-12):
                 break
@@ -107,9 +111,9 @@ def check_derivatives(face, G, seed=0, step=1e-5):
     eigenvalues' rounding (eps |A_c|, about 1e-10 at |G| ~ 1e6).
     """
     E = np.random.default_rng(seed).standard_normal(G.shape) * np.abs(G) * step
+    plus, centre, minus = (face.values(G + s * E) for s in (1, 0, -1))
     first, second = [], []
-    for i, (_, g, H) in enumerate(face.constraints(G)):
-        cp, c0, cm = (face.values(G + s * E)[i] for s in (1, 0, -1))
+    for (_, g, H), cp, c0, cm in zip(face.constraints(G), plus, centre, minus):
         d1, d2 = g @ E.ravel(), E.ravel() @ H @ E.ravel()
         first.append(abs(d1 - (cp - cm) / 2) / abs(d1))
         second.append(abs(d2 - (cp - 2 * c0 + cm)) / abs(d2))
@@ -137,8 +141,9 @@ def main(argv=None):
           f"{second:.1e} (second)")
     G_end, G = G, face.project(G)
     J_end = float(jflex.ltr_cost(problem, jnp.asarray(G_end), check=False))
-    print(f"projection onto the face: constraints {face.values(G_end)[0]:.3g} (margin, 1/tau), "
-          f"{face.values(G_end)[1]:.3g} (bound, relative) -> {face.values(G)[0]:.3g}, {face.values(G)[1]:.3g}; "
+    c_end, c_face = face.values(G_end), face.values(G)
+    print(f"projection onto the face: constraints {c_end[0]:.3g} (margin, 1/tau), "
+          f"{c_end[1]:.3g} (bound, relative) -> {c_face[0]:.3g}, {c_face[1]:.3g}; "
           f"max relative change of G {np.max(np.abs(G / G_end - 1)):.2e}; J {J_end:.10g} -> "
           f"{float(jflex.ltr_cost(problem, jnp.asarray(G), check=False)):.10g}")
     radius, rows = 0.01, []
