@@ -35,7 +35,7 @@ and no R term. Both use the symmetry of Q, R and X0~, which `jflex.ltr_problem`
 guarantees.
 
 The pole-magnitude barrier log trace X_r of the Cayley transform of A_c / r
-(`_cayley_log_trace_eig`) shares the same eigenvectors; its derivation is in
+(`_cayley_log_trace_eig_value`) shares the same eigenvectors; its derivation is in
 that function's docstring. Its fallback (and its ``solver="kron"``) is
 ``jax.hessian`` through `solve_lyapunov`, not a Kronecker factorisation.
 
@@ -155,72 +155,100 @@ def cayley_transform(A: Float[Array, "n n"], radius) -> Float[Array, "n n"]:
 # --------------------------------------------------------------------------- eigen basis
 
 
-def _cost_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
+def _cost_eig_value(problem: LTRProblem, G, factor: EigenFactor, shift):
+    """(J, relative residual, what `_cost_eig_derivatives` reuses): one solve, for L."""
+    RGC = problem.R @ G @ problem.C_aug
+    Qt = problem.Q + problem.C_aug.T @ G.T @ RGC
+    L, rL = _eig_solve(factor, problem.X0, shift=shift)
+    return jnp.trace(Qt @ L), rL, (RGC, Qt, L)
+
+
+def _cost_eig_derivatives(problem: LTRProblem, G, factor: EigenFactor, shift, aux):
+    """((gradient, Hessian) of J, relative residual of the adjoint solve S)."""
     B, C, R = problem.B_aug, problem.C_aug, problem.R
     p, q = G.shape
-    RGC = R @ G @ C
-    Qt = problem.Q + C.T @ G.T @ RGC
-    L, rL = _eig_solve(factor, problem.X0, shift=shift)
+    RGC, Qt, L = aux
     S, rS = _eig_solve(factor, Qt, shift=shift, transpose=True)
     U = RGC.T - S @ B
     LCt = L @ C.T
     V, W = factor.V, factor.Vinv
     H = _pair_hessian(W @ B, W @ LCt, V.T @ U, V.T @ C.T, _inverse_sums(factor, shift))
     H = H + 2.0 * jnp.einsum("ai,jb->ijab", R, C @ LCt).reshape(p * q, p * q)
-    return (jnp.trace(Qt @ L), 2.0 * U.T @ LCt, 0.5 * (H + H.T)), jnp.maximum(rL, rS)
+    return (2.0 * U.T @ LCt, 0.5 * (H + H.T)), rS
 
 
-def _trace_parts(factor: EigenFactor, B, C, shift):
-    """trace X, A_s X + X A_s^T + I = 0, with its gradient and Hessian along dA = -B E C (before the log).
-
-    Returns:
-        (X, S_m the adjoint solution, trace X, gradient (p, q), Hessian (p q, p q), relative residual).
-    """
+def _trace_derivatives(factor: EigenFactor, B, C, shift, X):
+    """The gradient (p, q) and Hessian (p q, p q) of trace X along dA = -B E C, X solving
+    A_s X + X A_s^T + I = 0 (before the log), with the adjoint solution S_m and its relative residual."""
     eye = jnp.eye(B.shape[0], dtype=B.dtype)
-    X, rX = _eig_solve(factor, eye, shift=shift)
     Sm, rS = _eig_solve(factor, eye, shift=shift, transpose=True)
     XCt = X @ C.T
     U = -Sm @ B
     V, W = factor.V, factor.Vinv
     HT = _pair_hessian(W @ B, W @ XCt, V.T @ U, V.T @ C.T, _inverse_sums(factor, shift))
-    return X, Sm, jnp.trace(X), 2.0 * U.T @ XCt, HT, jnp.maximum(rX, rS)
+    return Sm, 2.0 * U.T @ XCt, HT, rS
 
 
 def _log_of_trace(T, gT, HT):
-    """(log T, its gradient, its Hessian) from T and the gradient and Hessian of T."""
+    """(gradient, Hessian) of log T from T and the gradient and Hessian of T."""
     gv = gT.ravel()
-    return jnp.log(T), gT / T, HT / T - jnp.outer(gv, gv) / T**2
+    return gT / T, HT / T - jnp.outer(gv, gv) / T**2
 
 
-def _log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, shift):
-    _, _, T, gT, HT, residual = _trace_parts(factor, problem.B_aug, problem.C_aug, shift)
-    return _log_of_trace(T, gT, HT), residual
+def _log_trace_eig_value(problem: LTRProblem, G, factor: EigenFactor, shift):
+    eye = jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
+    X, rX = _eig_solve(factor, eye, shift=shift)
+    T = jnp.trace(X)
+    return jnp.log(T), rX, (X, T)
 
 
-def _cayley_log_trace_eig(problem: LTRProblem, G, factor: EigenFactor, radius):
+def _log_trace_eig_derivatives(problem: LTRProblem, G, factor: EigenFactor, shift, aux):
+    X, T = aux
+    _, gT, HT, rS = _trace_derivatives(factor, problem.B_aug, problem.C_aug, shift, X)
+    return _log_of_trace(T, gT, HT), rS
+
+
+def _cayley_log_trace_eig_value(problem: LTRProblem, G, factor: EigenFactor, radius):
     """log trace X_r, Cay X_r + X_r Cay^T + I = 0, Cay = (M - I)^-1 (M + I), M = A_c / radius.
 
     Cay = I + 2 N with N = (M - I)^-1 has the eigenvectors of A_c and the
     eigenvalues (lambda + r) / (lambda - r) (Hurwitz iff every |lambda| < r).
     Its derivative along a gain E is dCay = B^ E C^ with B^ = (2 / r) N B~ and
-    C^ = C~ N, so the first-order terms are those of `_log_trace_eig` with
+    C^ = C~ N, so the first-order terms are those of the margin barrier with
     B~ -> -B^, C~ -> C^; the second derivative of Cay,
     (2 / r^2)(N B~ E2 C~ N B~ E1 C~ N + (1 <-> 2)), adds to the Hessian of
     trace X_r the term (4 / r^2)(P_ja Z_bi + P_bi Z_ja), P = C^ X_r S_r N B~,
     Z = C^ B~ (S_r the adjoint solution), at the unit gains E1 = e_i e_j^T,
-    E2 = e_a e_b^T.
+    E2 = e_a e_b^T (`_cayley_log_trace_eig_derivatives`).
     """
-    B, C = problem.B_aug, problem.C_aug
-    p, q = G.shape
-    eye = jnp.eye(B.shape[0], dtype=B.dtype)
+    eye = jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
     N = jnp.linalg.solve(factor.A / radius - eye, eye)
     cay = EigenFactor(eye + 2.0 * N, (factor.lam + radius) / (factor.lam - radius), factor.V, factor.Vinv)
+    X, rX = _eig_solve(cay, eye)
+    T = jnp.trace(X)
+    return jnp.log(T), rX, (N, cay, X, T)
+
+
+def _cayley_log_trace_eig_derivatives(problem: LTRProblem, G, factor: EigenFactor, radius, aux):
+    B, C = problem.B_aug, problem.C_aug
+    p, q = G.shape
+    N, cay, X, T = aux
     C_eff = C @ N
-    X, Sm, T, gT, HT, residual = _trace_parts(cay, -(2.0 / radius) * N @ B, C_eff, 0.0)
+    Sm, gT, HT, rS = _trace_derivatives(cay, -(2.0 / radius) * N @ B, C_eff, 0.0, X)
     P, Z = C_eff @ X @ Sm @ N @ B, C_eff @ B
     extra = jnp.einsum("ja,bi->ijab", P, Z) + jnp.einsum("bi,ja->ijab", P, Z)
     HT = HT + (4.0 / radius**2) * extra.reshape(p * q, p * q)
-    return _log_of_trace(T, gT, 0.5 * (HT + HT.T)), residual
+    return _log_of_trace(T, gT, 0.5 * (HT + HT.T)), rS
+
+
+#: The eigen-basis terms in two phases, kind -> (value, derivatives):
+#: value(problem, G, factor, parameter) -> (value, relative residual, aux);
+#: derivatives(problem, G, factor, parameter, aux) -> ((gradient, Hessian), relative residual).
+_EIG_TERMS = {
+    "cost": (_cost_eig_value, _cost_eig_derivatives),
+    "log_trace": (_log_trace_eig_value, _log_trace_eig_derivatives),
+    "cayley_log_trace": (_cayley_log_trace_eig_value, _cayley_log_trace_eig_derivatives),
+}
 
 
 # --------------------------------------------------------------------------- Kronecker
@@ -273,11 +301,11 @@ def _log_trace_kron(problem: LTRProblem, G, shift):
     dX = _kron_solve(factor, dA @ X + X @ dAt)
     dSm = _kron_solve(factor, dAt @ Sm + Sm @ dA, transpose=True)
     HT = (-2.0 * B.T @ (dSm @ XCt + Sm @ dX @ C.T)).reshape(G.size, G.size)
-    return _log_of_trace(T, gT, 0.5 * (HT + HT.T))
+    return (jnp.log(T), *_log_of_trace(T, gT, 0.5 * (HT + HT.T)))
 
 
 def _cayley_log_trace_kron(problem: LTRProblem, G, radius):
-    """`_cayley_log_trace_eig` by ``jax.hessian`` through `solve_lyapunov` (the fallback)."""
+    """The Cayley barrier of `_cayley_log_trace_eig_value` by ``jax.hessian`` through `solve_lyapunov` (the fallback)."""
     eye = jnp.eye(problem.A_aug.shape[0], dtype=G.dtype)
 
     def f(G):
@@ -294,6 +322,88 @@ def _cayley_log_trace_kron(problem: LTRProblem, G, radius):
 def _check_solver(solver):
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+
+
+_KRON_TERMS = {"cost": _cost_kron, "log_trace": _log_trace_kron, "cayley_log_trace": _cayley_log_trace_kron}
+
+
+def _check_terms(terms):
+    if any(kind not in _KRON_TERMS for kind, _ in terms):
+        raise ValueError(f"term kinds must be 'cost', 'log_trace' or 'cayley_log_trace', got {[k for k, _ in terms]}")
+
+
+def _by_kron(problem, G, terms):
+    return tuple(_KRON_TERMS[kind](problem, G, parameter) for kind, parameter in terms)
+
+
+class TermValues(NamedTuple):
+    """The first phase of `derivatives`: the terms' values in the eigen basis, and what the second phase reuses."""
+
+    values: tuple
+    residual: Float[Array, ""]
+    aux: tuple
+
+
+def term_values(
+    problem: LTRProblem, G: Float[Array, "p q"], terms: tuple[tuple[str, float], ...], factor: EigenFactor
+) -> TermValues:
+    """The values of the terms of `derivatives` at G, in the eigen basis only (no fallback).
+
+    The first of `derivatives`' two phases: one Lyapunov solve per term (L for
+    the cost, X for a barrier), no adjoint solve and no Hessian. An optimiser
+    that rejects a trial point on its value alone stops here;
+    `term_derivatives` completes an accepted one (and falls back to the
+    Kronecker solves where the eigen basis is not accurate).
+
+    Arguments:
+        problem: the `LTRProblem`.
+        G: the gain [N P_w].
+        terms: as in `derivatives`.
+        factor: `eigen_factor(closed_loop(problem, G))`.
+
+    Returns:
+        A `TermValues`: the values (one per term), the largest relative
+        residual of their solves, and the solutions the second phase reuses.
+    """
+    _check_terms(terms)
+    parts = [_EIG_TERMS[kind][0](problem, G, factor, parameter) for kind, parameter in terms]
+    return TermValues(tuple(v for v, _, _ in parts), jnp.max(jnp.stack([r for _, r, _ in parts])),
+                      tuple(aux for _, _, aux in parts))
+
+
+def term_derivatives(
+    problem: LTRProblem,
+    G: Float[Array, "p q"],
+    terms: tuple[tuple[str, float], ...],
+    factor: EigenFactor,
+    first: TermValues,
+    *,
+    solver: str = "auto",
+    skip_fallback: Array | bool = False,
+) -> tuple:
+    """The second phase of `derivatives`: (value, gradient, Hessian) of each term from `term_values`' ``first``.
+
+    Arguments:
+        problem, G, terms, factor: those given to `term_values`.
+        first: its result.
+        solver: "auto" (the Kronecker solves, values included, where a residual
+            of either phase exceeds `EIGEN_RESIDUAL_TOLERANCE` or the eigenvector
+            matrix is numerically singular) or "eig".
+        skip_fallback: as in `derivatives`.
+
+    Returns:
+        One (value, gradient of the shape of G, Hessian (p q, p q)) per term.
+    """
+    if solver not in ("auto", "eig"):
+        raise ValueError(f"solver must be 'auto' or 'eig' here, got {solver!r}")
+    parts = [_EIG_TERMS[kind][1](problem, G, factor, parameter, aux)
+             for (kind, parameter), aux in zip(terms, first.aux)]
+    out = tuple((v, g, H) for v, ((g, H), _) in zip(first.values, parts))
+    if solver == "eig":
+        return out
+    residual = jnp.maximum(first.residual, jnp.max(jnp.stack([r for _, r in parts])))
+    accurate = (residual <= EIGEN_RESIDUAL_TOLERANCE) & (_eig_condition(factor) <= EIGENVECTOR_CONDITION_LIMIT)
+    return jax.lax.cond(accurate | skip_fallback, lambda: out, lambda: _by_kron(problem, G, terms))
 
 
 def derivatives(
@@ -326,25 +436,12 @@ def derivatives(
         linear equations (the caller tests feasibility).
     """
     _check_solver(solver)
-    kron = {"cost": _cost_kron, "log_trace": _log_trace_kron, "cayley_log_trace": _cayley_log_trace_kron}
-    eig = {"cost": _cost_eig, "log_trace": _log_trace_eig, "cayley_log_trace": _cayley_log_trace_eig}
-    if any(kind not in kron for kind, _ in terms):
-        raise ValueError(f"term kinds must be 'cost', 'log_trace' or 'cayley_log_trace', got {[k for k, _ in terms]}")
-
-    def by_kron():
-        return tuple(kron[kind](problem, G, shift) for kind, shift in terms)
-
+    _check_terms(terms)
     if solver == "kron":
-        return by_kron()
+        return _by_kron(problem, G, terms)
     factor = eigen_factor(closed_loop(problem, G)) if factor is None else factor
-    parts = [eig[kind](problem, G, factor, shift) for kind, shift in terms]
-    values = tuple(v for v, _ in parts)
-    if solver == "eig":
-        return values
-    accurate = (jnp.max(jnp.stack([r for _, r in parts])) <= EIGEN_RESIDUAL_TOLERANCE) & (
-        _eig_condition(factor) <= EIGENVECTOR_CONDITION_LIMIT)
-    accurate = accurate | skip_fallback
-    return jax.lax.cond(accurate, lambda: values, by_kron)
+    first = term_values(problem, G, terms, factor)
+    return term_derivatives(problem, G, terms, factor, first, solver=solver, skip_fallback=skip_fallback)
 
 
 def cost_derivatives(

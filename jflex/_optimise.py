@@ -65,7 +65,7 @@ from ._compensator import (
     moerder_calise_gain,
 )
 from ._linalg import solve_lyapunov, spectral_abscissa
-from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor
+from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -143,13 +143,41 @@ def _factor_below(problem, G, bound):
     return factor, (jnp.max(factor.lam.real) < bound) & jnp.all(jnp.isfinite(G))
 
 
+class _Model(eqx.Module):
+    """A model of phi evaluated in two phases (see `_trust_region_loop`).
+
+    ``value(G, mu) -> (phi, aux)``, phi = inf where infeasible, and
+    ``derivatives(G, mu, aux) -> (phi, gradient, Hessian (k, k))``, the value
+    repeated (the second phase may recompute it more accurately). Calling the
+    model runs both.
+    """
+
+    value: Any = eqx.field(static=True)
+    derivatives: Any = eqx.field(static=True)
+
+    def __call__(self, G, mu):
+        f, aux = self.value(G, mu)
+        return self.derivatives(G, mu, aux)
+
+
+def _as_model(model) -> _Model:
+    """A `_Model`; a plain model(G, mu) -> (phi, gradient, Hessian) is evaluated whole in the first phase."""
+    if isinstance(model, _Model):
+        return model
+    return _Model(lambda G, mu: (lambda out: (out[0], out))(model(G, mu)), lambda G, mu, out: out)
+
+
 def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
-    """model(G, mu) -> (phi, grad, Hessian) of `_phi`, the same function (inf where infeasible).
+    """The `_Model` of `_phi`, the same function (inf where infeasible).
 
     The derivatives are the closed forms of `jflex._ltr_derivatives`: one
     eigendecomposition of the closed loop serves the feasibility test, J, the
     margin barrier and the pole-magnitude barrier (``solver``, see
-    `jflex._ltr_derivatives.derivatives`).
+    `jflex._ltr_derivatives.derivatives`). The first phase
+    (`jflex._ltr_derivatives.term_values`) costs the eigendecomposition and one
+    Lyapunov solve per term, about a third of the whole; the second
+    (`term_derivatives`) adds the adjoint solves, the Hessians and, where the
+    eigen basis is not accurate, the Kronecker fallback.
     """
     # The terms of `_phi`: J (shifted: at the margin) and the barriers of `_barrier` times mu (shifted: at margin 0).
     terms = (("cost", margin),) if formulation == "shifted" else (("cost", 0.0), ("log_trace", margin))
@@ -157,19 +185,33 @@ def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
         terms = terms + ((("log_trace", 0.0),) if formulation == "shifted" else ()) + (
             ("cayley_log_trace", max_pole_magnitude),)
 
-    def model(G, mu):
+    def phi_of(values, mu, ok):
+        f = values[0] + mu * sum(values[1:])
+        return jnp.where(ok & jnp.isfinite(f) & (f > 0), f, jnp.inf)
+
+    def value(G, mu):
         factor, ok = _factor_below(obj.problem, G, -margin)
         if max_pole_magnitude is not None:
             ok = ok & (jnp.max(jnp.abs(factor.lam)) < max_pole_magnitude)
         # Infeasible points are mapped to the feasible G_safe before the solves (no NaN); their value is inf.
         Gs, factor = jax.lax.cond(ok, lambda: (G, factor),
                                   lambda: (obj.G_safe, eigen_factor(closed_loop(obj.problem, obj.G_safe))))
-        (f, g, H), *barriers = derivatives(obj.problem, Gs, terms, solver=solver, factor=factor, skip_fallback=~ok)
-        for b, gb, Hb in barriers:
-            f, g, H = f + mu * b, g + mu * gb, H + mu * Hb
-        return jnp.where(ok & jnp.isfinite(f) & (f > 0), f, jnp.inf), g, H
+        if solver == "kron":  # the reference: everything in the first phase
+            parts = derivatives(obj.problem, Gs, terms, solver="kron")
+            return phi_of(tuple(v for v, _, _ in parts), mu, ok), (Gs, factor, ok, parts)
+        first = term_values(obj.problem, Gs, terms, factor)
+        return phi_of(first.values, mu, ok), (Gs, factor, ok, first)
 
-    return model
+    def derivatives_of(G, mu, aux):
+        Gs, factor, ok, first = aux
+        parts = first if solver == "kron" else term_derivatives(obj.problem, Gs, terms, factor, first,
+                                                                solver=solver, skip_fallback=~ok)
+        (f, g, H), *barriers = parts
+        for _, gb, Hb in barriers:
+            g, H = g + mu * gb, H + mu * Hb
+        return phi_of(tuple(v for v, _, _ in parts), mu, ok), g, H
+
+    return _Model(value, derivatives_of)
 
 
 # --------------------------------------------------------------------------- trust-region Newton
@@ -177,7 +219,12 @@ def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
 
 def _trust_region_step(g, H, radius):
     """Exact solution of min g.p + p.H p / 2 over |p| <= radius (Moré-Sorensen, bisection on lambda)."""
-    e, V = jnp.linalg.eigh(0.5 * (H + H.T))
+    return _trust_region_step_eigh(g, jnp.linalg.eigh(0.5 * (H + H.T)), radius)
+
+
+def _trust_region_step_eigh(g, eigh, radius):
+    """`_trust_region_step` from ``eigh`` = (e, V), the eigendecomposition of the symmetric H."""
+    e, V = eigh
     gp = V.T @ g
     lo = jnp.maximum(0.0, -e[0])
     lo = lo + 1e-12 * jnp.maximum(1.0, jnp.max(jnp.abs(e)))
@@ -199,6 +246,13 @@ def _trust_region_step(g, H, radius):
     return -V @ (gp / (e + lam))
 
 
+def _scaled_eigh(H, scale):
+    """The eigendecomposition of the Hessian in the coordinates G / scale (symmetrised)."""
+    s = scale.ravel()
+    Hx = H * jnp.outer(s, s)
+    return jnp.linalg.eigh(0.5 * (Hx + Hx.T))
+
+
 class _TRState(eqx.Module):
     G: Array
     f: Array
@@ -212,15 +266,21 @@ class _TRState(eqx.Module):
     stage: Array
     stationarity: Array
     stalled: Array
+    eigh: tuple  # (e, V) of the Hessian in the coordinates G / scale
 
 
 def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_iterations, max_stages):
     """(init, cond, body) of the interior-point / trust-region Newton loop on phi(G, mu).
 
     ``model(G, mu)`` returns (phi, grad phi, Hessian of phi as a (k, k) matrix),
-    phi = inf at infeasible G. The state carries them at the current iterate:
-    each iteration evaluates the model once, at the trial point, and again only
-    when mu changes.
+    phi = inf at infeasible G; a `_Model` is evaluated in two phases: the value
+    at every trial point, the derivatives only where it is accepted (about a
+    quarter of the trial points is rejected). The state carries phi, its
+    derivatives and the eigendecomposition of the scaled Hessian at the current
+    iterate (a rejected step shrinks the region and reuses it): each iteration
+    evaluates the model once, at the trial point, and again only when mu
+    changes. Under vmap the conditionals become selects and every phase is
+    computed.
 
     `_barrier_newton_run` runs them in a `lax.while_loop` (jit-, vmap- and
     `lax.map`-compatible); `_barrier_newton_host` drives the same body from
@@ -233,12 +293,15 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
         a = jnp.abs(G)
         return a + 1e-3 * jnp.max(a) + 1e-12
 
+    model = _as_model(model)
+
     def init(G0, mu0):
         f, g, H = model(G0, mu0)
+        scale = rescale(G0)
         return _TRState(
-            G=G0, f=f, g=g, H=H, mu=jnp.asarray(mu0), radius=jnp.asarray(1.0), scale=rescale(G0),
+            G=G0, f=f, g=g, H=H, mu=jnp.asarray(mu0), radius=jnp.asarray(1.0), scale=scale,
             stage_iter=jnp.asarray(0), iterations=jnp.asarray(0), stage=jnp.asarray(0),
-            stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False),
+            stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False), eigh=_scaled_eigh(H, scale),
         )
 
     def cond(st):
@@ -251,9 +314,9 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
         gx = st.g.ravel() * s
         Hx = st.H * jnp.outer(s, s)
         rs = jnp.linalg.norm(gx) / jnp.abs(f)
-        p = _trust_region_step(gx, Hx, st.radius)
+        p = _trust_region_step_eigh(gx, st.eigh, st.radius)
         G_new = st.G + (p * s).reshape(st.G.shape)
-        f_new, g_new, H_new = model(G_new, st.mu)
+        f_new, aux = model.value(G_new, st.mu)
         pred = -(gx @ p + 0.5 * p @ Hx @ p)
         ratio = jnp.where(jnp.isfinite(f_new) & (pred > 0), (f - f_new) / pred, -1.0)
         # Next to a stationary point the predicted decrease falls below the rounding
@@ -267,8 +330,7 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
         radius = jnp.where(ratio < 0.25, 0.25 * jnp.minimum(pn, st.radius),
                            jnp.where((ratio > 0.75) & (pn > 0.99 * st.radius), jnp.minimum(2 * st.radius, 10.0), st.radius))
         G = jnp.where(accept, G_new, st.G)
-        current = jax.tree_util.tree_map(lambda new, old: jnp.where(accept, new, old), (f_new, g_new, H_new),
-                                         (f, st.g, st.H))
+        current = jax.lax.cond(accept, lambda: model.derivatives(G_new, st.mu, aux), lambda: (f, st.g, st.H))
         stalled = radius < 1e-13
         stage_done = (rs <= inner_tol) | (st.stage_iter + 1 >= max_inner) | stalled
         last_stage = st.mu * mu_factor < mu_final * jnp.abs(current[0])
@@ -279,6 +341,8 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
         next_stage = jnp.where(stage_done, jnp.where(last_stage | stalled, max_stages, st.stage + 1), st.stage)
         # (Under vmap this cond becomes a select: the model is then evaluated twice per iteration.)
         f_cur, g_cur, H_cur = jax.lax.cond(new_mu, lambda: model(G, next_mu), lambda: current)
+        scale = jnp.where(stage_done, rescale(G), st.scale)
+        eigh = jax.lax.cond(accept | stage_done, lambda: _scaled_eigh(H_cur, scale), lambda: st.eigh)
         return _TRState(
             G=G,
             f=f_cur,
@@ -286,12 +350,13 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
             H=H_cur,
             mu=next_mu,
             radius=jnp.where(stage_done, jnp.maximum(radius, 1.0), radius),
-            scale=jnp.where(stage_done, rescale(G), st.scale),
+            scale=scale,
             stage_iter=jnp.where(stage_done, 0, st.stage_iter + 1),
             iterations=st.iterations + 1,
             stage=next_stage,
             stationarity=rs,
             stalled=stalled,
+            eigh=eigh,
         )
 
     return init, cond, body

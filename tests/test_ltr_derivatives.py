@@ -135,13 +135,13 @@ def test_auto_solver_falls_back_to_kronecker(problem_and_start, monkeypatch):
     problem, G = problem_and_start
     terms = (("cost", 0.0), ("log_trace", MARGIN))
     kron = derivatives(problem, G, terms, solver="kron")
-    real_cost_eig = ltr_derivatives._cost_eig
+    real_value, real_derivatives = ltr_derivatives._EIG_TERMS["cost"]
 
-    def wrong_cost_eig(*args):
-        values, _ = real_cost_eig(*args)
-        return tuple(2.0 * v for v in values), jnp.asarray(1.0)
+    def wrong_value(*args):
+        value, _, aux = real_value(*args)
+        return 2.0 * value, jnp.asarray(1.0), aux
 
-    monkeypatch.setattr(ltr_derivatives, "_cost_eig", wrong_cost_eig)
+    monkeypatch.setitem(ltr_derivatives._EIG_TERMS, "cost", (wrong_value, real_derivatives))
     auto = derivatives(problem, G, terms, solver="auto")
     eig = derivatives(problem, G, terms, solver="eig")
     for a, b in zip(jax.tree_util.tree_leaves(auto), jax.tree_util.tree_leaves(kron)):

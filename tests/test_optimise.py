@@ -323,3 +323,34 @@ def test_chunked_host_loop_equals_while_loop(paper_problem, start):
     assert int(host.stage) == int(loop.stage) >= 7
     np.testing.assert_allclose(np.asarray(host.G), np.asarray(loop.G), rtol=1e-10)
     np.testing.assert_allclose(float(host.f), float(loop.f), rtol=1e-10)
+
+
+def test_two_phase_model_equals_eager_model(paper_problem, start):
+    # The loop evaluates the eigen-basis model in two phases (the value at every trial point, the
+    # derivatives only where the point is accepted; the scaled Hessian's eigendecomposition reused after a
+    # rejection). The Kronecker model (solver="kron", an independent solver) is evaluated whole at every
+    # trial point. Both must give the same iterates: 30 iterations with rejected steps among them and two
+    # changes of mu, equal to 1e-8 relative (the two solvers agree to about 1e-11 at one point; 30
+    # iterations amplify that; a stale gradient or Hessian after an accepted step would change the
+    # iterates at order one).
+    import jax.numpy as jnp
+
+    from jflex._optimise import _barrier_newton_host, _Objective, _phi_model
+
+    obj = _Objective(paper_problem, start)
+    mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
+    opts = tuple(sorted(dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=12,
+                             max_stages=200).items())) + (("max_iterations", jnp.asarray(30)),)
+
+    def kron_model(*args):
+        return _phi_model(*args, solver="kron")
+
+    iterates = []
+    split = _barrier_newton_host(_phi_model, (obj, "margin", MARGIN, None), start, mu0, opts,
+                                 lambda began, Gs, ran: iterates.extend(np.asarray(Gs)[np.asarray(ran)]))
+    kron = _barrier_newton_host(kron_model, (obj, "margin", MARGIN, None), start, mu0, opts)
+    rejected = sum(np.array_equal(a, b) for a, b in zip([np.asarray(start)] + iterates, iterates))
+    assert len(iterates) == 30 and rejected >= 2 and int(split.stage) >= 2
+    assert int(split.stage) == int(kron.stage)
+    np.testing.assert_allclose(np.asarray(split.G), np.asarray(kron.G), rtol=1e-8)
+    np.testing.assert_allclose(float(split.f), float(kron.f), rtol=1e-8)
