@@ -860,6 +860,18 @@ def _run_optax(obj, G0, formulation, margin, max_pole_magnitude, options, which)
     return x * scale, iterations, [], history
 
 
+@eqx.filter_jit
+def _mc_direction(problem, G):
+    """G_MC(G) - G, the Moerder-Calise step (compiled once per shape, not per problem)."""
+    return moerder_calise_gain(problem, G) - G
+
+
+@eqx.filter_jit
+def _mc_trial(problem, G):
+    """(spectral abscissa, J) at a trial gain; J is that of the linear equations where the loop is unstable."""
+    return jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))), ltr_cost(problem, G, check=False)
+
+
 def moerder_calise(
     problem: LTRProblem,
     G0: Float[ArrayLike, "p q"],
@@ -879,22 +891,18 @@ def moerder_calise(
         (G, iterations, history of J).
     """
     G = _check_gain(problem, G0)
-    cost = jax.jit(lambda G: ltr_cost(problem, G, check=False))
-    target = jax.jit(lambda G: moerder_calise_gain(problem, G))
-    absc = jax.jit(lambda G: jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))))
-    J = float(cost(G))
+    J = float(_mc_trial(problem, G)[1])
     history = [J]
     k = 0
     for k in range(1, max_iterations + 1):
-        D = target(G) - G
+        D = _mc_direction(problem, G)
         t, accepted = 1.0, False
         while t > 1e-12:
             Gn = G + t * D
-            if float(absc(Gn)) < -margin:
-                Jn = float(cost(Gn))
-                if np.isfinite(Jn) and 0 < Jn < J:
-                    accepted = True
-                    break
+            abscissa, Jn = (float(x) for x in _mc_trial(problem, Gn))
+            if abscissa < -margin and np.isfinite(Jn) and 0 < Jn < J:
+                accepted = True
+                break
             t *= 0.5
         if not accepted:
             break
