@@ -164,7 +164,12 @@ def _as_model(model) -> _Model:
     """A `_Model`; a plain model(G, mu) -> (phi, gradient, Hessian) is evaluated whole in the first phase."""
     if isinstance(model, _Model):
         return model
-    return _Model(lambda G, mu: (lambda out: (out[0], out))(model(G, mu)), lambda G, mu, out: out)
+
+    def value(G, mu):
+        out = model(G, mu)
+        return out[0], out
+
+    return _Model(value, lambda G, mu, out: out)
 
 
 def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
@@ -862,14 +867,19 @@ def _run_optax(obj, G0, formulation, margin, max_pole_magnitude, options, which)
 
 @eqx.filter_jit
 def _mc_direction(problem, G):
-    """G_MC(G) - G, the Moerder-Calise step (compiled once per shape, not per problem)."""
+    """G_MC(G) - G, the Moerder-Calise step. This and the two below are `moerder_calise`'s compiled pieces, at
+    module level so that they compile once per shape, not once per problem."""
     return moerder_calise_gain(problem, G) - G
 
 
 @eqx.filter_jit
-def _mc_trial(problem, G):
-    """(spectral abscissa, J) at a trial gain; J is that of the linear equations where the loop is unstable."""
-    return jnp.max(jnp.real(_eigvals(closed_loop(problem, G)))), ltr_cost(problem, G, check=False)
+def _mc_abscissa(problem, G):
+    return jnp.max(jnp.real(_eigvals(closed_loop(problem, G))))
+
+
+@eqx.filter_jit
+def _mc_cost(problem, G):
+    return ltr_cost(problem, G, check=False)
 
 
 def moerder_calise(
@@ -891,7 +901,7 @@ def moerder_calise(
         (G, iterations, history of J).
     """
     G = _check_gain(problem, G0)
-    J = float(_mc_trial(problem, G)[1])
+    J = float(_mc_cost(problem, G))
     history = [J]
     k = 0
     for k in range(1, max_iterations + 1):
@@ -899,10 +909,11 @@ def moerder_calise(
         t, accepted = 1.0, False
         while t > 1e-12:
             Gn = G + t * D
-            abscissa, Jn = (float(x) for x in _mc_trial(problem, Gn))
-            if abscissa < -margin and np.isfinite(Jn) and 0 < Jn < J:
-                accepted = True
-                break
+            if float(_mc_abscissa(problem, Gn)) < -margin:
+                Jn = float(_mc_cost(problem, Gn))
+                if np.isfinite(Jn) and 0 < Jn < J:
+                    accepted = True
+                    break
             t *= 0.5
         if not accepted:
             break

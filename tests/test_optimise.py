@@ -6,7 +6,15 @@ import pytest
 import scipy.linalg
 
 from jflex._compensator import closed_loop, ltr_cost, ltr_gradient
-from jflex._optimise import design_compensator, kkt_residual, moerder_calise
+from jflex._optimise import (
+    _barrier_newton_host,
+    _barrier_newton_run,
+    _Objective,
+    _phi_model,
+    design_compensator,
+    kkt_residual,
+    moerder_calise,
+)
 
 from test_compensator import paper_problem_and_start
 
@@ -27,6 +35,11 @@ def start():
 def default_design(paper_problem, start):
     """The default method from the default start, with a reduced iteration budget (shared by the tests)."""
     return design_compensator(paper_problem, None, start, max_iterations=150, max_inner=30)
+
+
+def _kron_phi_model(*args):
+    """`_phi_model` with the Kronecker solver (evaluated whole, in the first phase)."""
+    return _phi_model(*args, solver="kron")
 
 
 def _abscissa(problem, G):
@@ -307,17 +320,12 @@ def test_chunked_host_loop_equals_while_loop(paper_problem, start):
     # 10 iterations) and 75 iterations amplify it to 1e-11..1e-8, which is not the loop logic under test.
     import jax.numpy as jnp
 
-    from jflex._optimise import _barrier_newton_host, _barrier_newton_run, _Objective, _phi_model
-
-    def make_model(*args):
-        return _phi_model(*args, solver="kron")
-
     obj = _Objective(paper_problem, start)
     mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
     opts = dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=10, max_stages=200)
-    host = _barrier_newton_host(make_model, (obj, "margin", MARGIN, None), start, mu0,
+    host = _barrier_newton_host(_kron_phi_model, (obj, "margin", MARGIN, None), start, mu0,
                                 tuple(sorted(opts.items())) + (("max_iterations", jnp.asarray(75)),))
-    loop = jax.jit(lambda G0, mu0: _barrier_newton_run(make_model(obj, "margin", MARGIN, None), G0, mu0,
+    loop = jax.jit(lambda G0, mu0: _barrier_newton_run(_kron_phi_model(obj, "margin", MARGIN, None), G0, mu0,
                                                        max_iterations=75, **opts))(start, mu0)
     assert int(host.iterations) == int(loop.iterations) == 75
     assert int(host.stage) == int(loop.stage) >= 7
@@ -335,20 +343,15 @@ def test_two_phase_model_equals_eager_model(paper_problem, start):
     # iterates at order one).
     import jax.numpy as jnp
 
-    from jflex._optimise import _barrier_newton_host, _Objective, _phi_model
-
     obj = _Objective(paper_problem, start)
     mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
     opts = tuple(sorted(dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=12,
                              max_stages=200).items())) + (("max_iterations", jnp.asarray(30)),)
 
-    def kron_model(*args):
-        return _phi_model(*args, solver="kron")
-
     iterates = []
     split = _barrier_newton_host(_phi_model, (obj, "margin", MARGIN, None), start, mu0, opts,
                                  lambda began, Gs, ran: iterates.extend(np.asarray(Gs)[np.asarray(ran)]))
-    kron = _barrier_newton_host(kron_model, (obj, "margin", MARGIN, None), start, mu0, opts)
+    kron = _barrier_newton_host(_kron_phi_model, (obj, "margin", MARGIN, None), start, mu0, opts)
     rejected = sum(np.array_equal(a, b) for a, b in zip([np.asarray(start)] + iterates, iterates))
     assert len(iterates) == 30 and rejected >= 2 and int(split.stage) >= 2
     assert int(split.stage) == int(kron.stage)
