@@ -20,7 +20,6 @@ Run: python benchmarks/bench_lyapunov.py  (writes benchmarks/results/bench_lyapu
 
 from __future__ import annotations
 
-import csv
 import os
 import pathlib
 import time
@@ -34,6 +33,7 @@ import scipy.linalg as sl  # noqa: E402
 
 import jflex  # noqa: E402,F401  (enables float64)
 from jflex import _linalg  # noqa: E402
+from jflex._report import write_csv  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 SIZES = (8, 12, 16, 24)
@@ -165,14 +165,8 @@ def main():
         boundary_rows.append(row)
 
     RESULTS.mkdir(exist_ok=True)
-    with open(RESULTS / "bench_lyapunov.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    with open(RESULTS / "bench_lyapunov_boundary.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(boundary_rows[0]))
-        w.writeheader()
-        w.writerows(boundary_rows)
+    write_csv(RESULTS / "bench_lyapunov.csv", rows)
+    write_csv(RESULTS / "bench_lyapunov_boundary.csv", boundary_rows)
     lines = [
         f"Lyapunov solve, CPU ({jax.devices()[0].device_kind}), one thread; batch = vmap over {BATCH} systems "
         "(scipy: Python loop). Run time = best of 7 calls after compilation (shared machine).",

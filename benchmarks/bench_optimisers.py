@@ -21,7 +21,6 @@ starts in optimiser_starts_<obs>.npz.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import time
 
@@ -40,6 +39,7 @@ from jflex._optimise import (
     perturbed_starts,
     stabilising_start,
 )
+from jflex._report import write_csv
 
 MARGIN = 0.01
 
@@ -208,14 +208,8 @@ def summarise(per_start):
 
 
 def write_optimiser_tables(out, stem, per_start, rows, caption):
-    with open(os.path.join(out, f"{stem}_per_start.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, list(per_start[0]))
-        w.writeheader()
-        w.writerows(per_start)
-    with open(os.path.join(out, f"{stem}.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(os.path.join(out, f"{stem}_per_start.csv"), per_start)
+    write_csv(os.path.join(out, f"{stem}.csv"), rows)
     t_ref = rows[-1]["run_s_median"]
     lines = [caption, "",
              "| method | compile (s) | run per start, median (s) | speed-up vs scipy (whole run) | iterations (mean) "

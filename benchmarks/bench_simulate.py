@@ -25,7 +25,6 @@ Writes benchmarks/results/bench_simulate.csv and .md.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import platform
 import time
@@ -40,6 +39,7 @@ import scipy.integrate  # noqa: E402
 import jflex  # noqa: E402
 from jflex._control import fast_design, paper_controllers  # noqa: E402
 from jflex import _dynamics as _dyn  # noqa: E402
+from jflex._report import write_csv  # noqa: E402
 from jflex._simulate import _vector_field, simulate  # noqa: E402
 
 RTOL, ATOL = 1e-9, 1e-11
@@ -180,10 +180,7 @@ def main(argv=None):
     ]
     os.makedirs(args.out, exist_ok=True)
     csv_path = os.path.join(args.out, "bench_simulate.csv")
-    with open(csv_path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(csv_path, rows)
     header = "| case | compile (s) | run (s) | runs/s | speed-up vs scipy | note |"
     lines = [
         "# Closed-loop simulation: jflex vs scipy loop",

@@ -30,7 +30,6 @@ with ``--out DIR`` it writes DIR/active_set_check.csv.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import time
 
@@ -42,6 +41,7 @@ import jflex
 from jflex._design_report import BOUNDED_POLE_MAGNITUDE, CANONICAL
 from jflex._ltr_derivatives import cost_derivatives
 from jflex._optimise import _trust_region_step
+from jflex._report import write_csv
 
 jax.config.update("jax_enable_x64", True)
 
@@ -184,10 +184,7 @@ def main(argv=None):
     if args.out:
         os.makedirs(args.out, exist_ok=True)
         path = os.path.join(args.out, "active_set_check.csv")
-        with open(path, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+        write_csv(path, rows)
         print("wrote", path)
 
 

@@ -10,7 +10,6 @@ text histogram of the costs; saves results/multistart_<obs>[_bound<B>].csv.
 """
 
 import argparse
-import csv
 import os
 import sys
 
@@ -21,6 +20,7 @@ sys.path.insert(0, os.path.join(HERE, "..", "benchmarks"))
 
 import jflex  # noqa: E402
 from bench_optimisers import assess, make_starts  # noqa: E402
+from jflex._report import write_csv  # noqa: E402
 
 
 def main():
@@ -57,10 +57,7 @@ def main():
     out = os.path.join(HERE, "results")
     os.makedirs(out, exist_ok=True)
     tag = f"{obs[0]}{obs[1]}" + ("" if args.bound is None else f"_bound{args.bound:g}")
-    with open(os.path.join(out, f"multistart_{tag}.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(os.path.join(out, f"multistart_{tag}.csv"), rows)
 
 
 if __name__ == "__main__":

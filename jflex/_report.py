@@ -8,6 +8,7 @@ report.md that puts every paper number beside jflex's.
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -40,6 +41,34 @@ def to_jsonable(value: Any) -> Any:
     if isinstance(value, (np.bool_,)):
         return bool(value)
     return value
+
+
+def write_csv(path: str | os.PathLike, rows: list[dict], fieldnames: list[str] | None = None) -> str:
+    """Write dict rows as a CSV file (atomically: a partial file never replaces a finished one).
+
+    Arguments:
+        path: the file.
+        rows: one dict per row.
+        fieldnames: the columns, in order (default: the first row's keys).
+
+    Returns:
+        The path, as a string.
+
+    Raises:
+        ValueError: no rows and no fieldnames (the columns would be unknown).
+    """
+    if fieldnames is None:
+        if not rows:
+            raise ValueError("write_csv needs rows or fieldnames")
+        fieldnames = list(rows[0])
+    path = os.fspath(path)
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(fieldnames))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+    return path
 
 
 def model_section(params: ArmParams | None = None) -> dict:
