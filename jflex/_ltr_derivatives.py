@@ -35,7 +35,7 @@ and no R term. Both use the symmetry of Q, R and X0~, which `jflex.ltr_problem`
 guarantees.
 
 The pole-magnitude barrier log trace X_r of the Cayley transform of A_c / r
-(`_cayley_log_trace_eig_value`) shares the same eigenvectors; its derivation is in
+(`_cayley_system`) shares the same eigenvectors; its derivation is in
 that function's docstring. Its fallback (and its ``solver="kron"``) is
 ``jax.hessian`` through `solve_lyapunov`, not a Kronecker factorisation.
 
@@ -52,9 +52,13 @@ unless its refined residual is above `EIGEN_RESIDUAL_TOLERANCE` or the
 eigenvector matrix is numerically singular (a nearly defective A_c), and the
 Kronecker one otherwise (a `lax.cond`: under vmap both are computed).
 
-Measured (CPU, one thread, paper problem (2, 2), 24 gains, n = 12): J and the
+The terms of one loop share the eigenvectors, so their equations are solved in
+one stacked pass (`_eig_solve_stacked`: the primal equations of every term at
+once, then the adjoint ones) and their pair Hessians in one batched
+contraction. Measured (CPU, one thread, paper problem (2, 2), 24 gains, n = 12): J and the
 barrier with their gradients and Hessians in 0.32 ms by the eigen basis against
-2.7 ms by the Kronecker factorisations; they agree to 1e-11 relative or to the
+2.7 ms by the Kronecker factorisations (before the stacking; with it, on the model's own
+(1, 3) problem, 0.159 ms against 0.211 ms term by term, same session); they agree to 1e-11 relative or to the
 conditioning of the point (a closed-loop pair 3.5e-9 from the margin: the
 barrier's trace then has a relative condition of about 1e-6 for both solvers,
 checked against a 40-digit solve). The tests compare the solvers with
@@ -64,7 +68,7 @@ optimiser's model), and the switch of "auto" to the Kronecker path.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -102,9 +106,55 @@ def _eig_condition(factor: EigenFactor) -> Float[Array, ""]:
     return jnp.linalg.norm(factor.V) * jnp.linalg.norm(factor.Vinv)
 
 
-def _inverse_sums(factor: EigenFactor, shift) -> Complex[Array, "n n"]:
-    lam = factor.lam + shift
-    return 1.0 / (lam[:, None] + lam[None, :])
+def _inverse_sums(lam: Complex[Array, "*k n"]) -> Complex[Array, "*k n n"]:
+    """F_ij = 1 / (lambda_i + lambda_j), over a leading stack of eigenvalue vectors."""
+    return 1.0 / (lam[..., :, None] + lam[..., None, :])
+
+
+def _eig_solve_stacked(V, W, Q, lam, A, *, transpose=False, refine=2):
+    """X_k with A_k X_k + X_k A_k^T + Q_k = 0 (A_k^T X_k + X_k A_k + Q_k = 0 if transpose), for a stack k.
+
+    Every A_k = V diag(lam_k) V^-1 shares the eigenvectors V (W = V^-1): the
+    terms of one loop (J, the margin barrier, the Cayley barrier) are solved in
+    one pass of stacked products instead of one pass per term (the ops at n = 12
+    cost mostly their dispatch, so the stack costs about as much as one term).
+
+    Arguments:
+        V, W: (n, n) the shared eigenvectors and their inverse.
+        Q: (k, n, n) right-hand sides.
+        lam: (k, n) the eigenvalues of each A_k.
+        A: (k, n, n) the A_k (for the refinement's real residual).
+        transpose: solve the transposed equations.
+        refine: steps of iterative refinement on the real residual.
+
+    Returns:
+        (X (k, n, n), the largest relative residual
+        max|Q_k + A_k X_k + X_k A_k^T| / (max|Q_k| + 2 max|A_k| max|X_k|) over k,
+        F (k, n, n) = `_inverse_sums(lam)`).
+    """
+    F = _inverse_sums(lam)
+    if transpose:
+        A = jnp.swapaxes(A, -1, -2)
+
+        def once(R):
+            return jnp.einsum("ji,kjl,lm->kim", W, -jnp.einsum("ji,kjl,lm->kim", V, R, V) * F, W).real
+    else:
+
+        def once(R):
+            return jnp.einsum("ij,kjl,ml->kim", V, -jnp.einsum("ij,kjl,ml->kim", W, R, W) * F, V).real
+
+    def residual(X):
+        return Q + A @ X + X @ jnp.swapaxes(A, -1, -2)
+
+    X = once(Q)
+    for _ in range(refine):
+        X = X + once(residual(X))
+
+    def peak(M):
+        return jnp.max(jnp.abs(M), axis=(-2, -1))
+
+    relative = peak(residual(X)) / (peak(Q) + 2 * peak(A) * peak(X))
+    return X, jnp.max(relative), F
 
 
 def _eig_solve(factor: EigenFactor, Q, *, shift=0.0, transpose=False, refine=2):
@@ -113,27 +163,10 @@ def _eig_solve(factor: EigenFactor, Q, *, shift=0.0, transpose=False, refine=2):
     Returns:
         (X, relative residual max|Q + A_s X + X A_s^T| / (max|Q| + 2 max|A_s| max|X|)).
     """
-    A, _, V, W = factor
-    F = _inverse_sums(factor, shift)
-    As = A + shift * jnp.eye(A.shape[0], dtype=A.dtype)
-    if transpose:
-        As = As.T
-
-        def once(Q):
-            return (W.T @ (-(V.T @ Q @ V) * F) @ W).real
-    else:
-
-        def once(Q):
-            return (V @ (-(W @ Q @ W.T) * F) @ V.T).real
-
-    def residual(X):
-        return Q + As @ X + X @ As.T
-
-    X = once(Q)
-    for _ in range(refine):
-        X = X + once(residual(X))
-    scale = jnp.max(jnp.abs(Q)) + 2 * jnp.max(jnp.abs(As)) * jnp.max(jnp.abs(X))
-    return X, jnp.max(jnp.abs(residual(X))) / scale
+    As = factor.A + shift * jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
+    X, residual, _ = _eig_solve_stacked(factor.V, factor.Vinv, Q[None], (factor.lam + shift)[None], As[None],
+                                        transpose=transpose, refine=refine)
+    return X[0], residual
 
 
 def _pair_hessian(beta, eta, nu, gamma, F):
@@ -155,38 +188,50 @@ def cayley_transform(A: Float[Array, "n n"], radius) -> Float[Array, "n n"]:
 # --------------------------------------------------------------------------- eigen basis
 
 
-def _cost_eig_value(problem: LTRProblem, G, factor: EigenFactor, shift):
-    """(J, relative residual, what `_cost_eig_derivatives` reuses): one solve, for L."""
+class _EigTerm(NamedTuple):
+    """One kind of term, trace(Q_t X) or log trace X with A_t X + X A_t^T + Q = 0, in the eigen basis.
+
+    Every A_t has the closed loop's eigenvectors, and its first-order change
+    along a unit gain E is dA_t = -B_t E C_t. The callables:
+
+    - ``system(problem, G, factor, parameter) -> (prep, Q, lam_t, A_t)``: the
+      primal equation (what the term's other callables reuse in ``prep``);
+    - ``value(prep, X) -> value``;
+    - ``adjoint(problem, prep) -> Q_s``: the right-hand side of the adjoint
+      equation A_t^T S + S A_t + Q_s = 0;
+    - ``tangent(problem, prep, S) -> (B_t, C_t, U)``, U = dQ_t / 2 - S B_t in
+      the form of eq. (22c) (the gradient of the trace is 2 U^T X C_t^T);
+    - ``finish(problem, prep, X, S, gradient, Hessian) -> (gradient, Hessian)``:
+      the term's own parts added to those of the trace (the R term of J, the
+      log, the Cayley transform's second derivative).
+    """
+
+    system: Any
+    value: Any
+    adjoint: Any
+    tangent: Any
+    finish: Any
+
+
+def _shifted(factor: EigenFactor, shift):
+    return factor.lam + shift, factor.A + shift * jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
+
+
+def _cost_system(problem: LTRProblem, G, factor: EigenFactor, shift):
     RGC = problem.R @ G @ problem.C_aug
     Qt = problem.Q + problem.C_aug.T @ G.T @ RGC
-    L, rL = _eig_solve(factor, problem.X0, shift=shift)
-    return jnp.trace(Qt @ L), rL, (RGC, Qt, L)
+    return (RGC, Qt), problem.X0, *_shifted(factor, shift)
 
 
-def _cost_eig_derivatives(problem: LTRProblem, G, factor: EigenFactor, shift, aux):
-    """((gradient, Hessian) of J, relative residual of the adjoint solve S)."""
-    B, C, R = problem.B_aug, problem.C_aug, problem.R
-    p, q = G.shape
-    RGC, Qt, L = aux
-    S, rS = _eig_solve(factor, Qt, shift=shift, transpose=True)
-    U = RGC.T - S @ B
-    LCt = L @ C.T
-    V, W = factor.V, factor.Vinv
-    H = _pair_hessian(W @ B, W @ LCt, V.T @ U, V.T @ C.T, _inverse_sums(factor, shift))
-    H = H + 2.0 * jnp.einsum("ai,jb->ijab", R, C @ LCt).reshape(p * q, p * q)
-    return (2.0 * U.T @ LCt, 0.5 * (H + H.T)), rS
+def _cost_tangent(problem: LTRProblem, prep, S):
+    RGC, _ = prep
+    return problem.B_aug, problem.C_aug, RGC.T - S @ problem.B_aug
 
 
-def _trace_derivatives(factor: EigenFactor, B, C, shift, X):
-    """The gradient (p, q) and Hessian (p q, p q) of trace X along dA = -B E C, X solving
-    A_s X + X A_s^T + I = 0 (before the log), with the adjoint solution S_m and its relative residual."""
-    eye = jnp.eye(B.shape[0], dtype=B.dtype)
-    Sm, rS = _eig_solve(factor, eye, shift=shift, transpose=True)
-    XCt = X @ C.T
-    U = -Sm @ B
-    V, W = factor.V, factor.Vinv
-    HT = _pair_hessian(W @ B, W @ XCt, V.T @ U, V.T @ C.T, _inverse_sums(factor, shift))
-    return Sm, 2.0 * U.T @ XCt, HT, rS
+def _cost_finish(problem: LTRProblem, prep, X, S, g, H):
+    p, q = problem.R.shape[0], problem.C_aug.shape[0]
+    H = H + 2.0 * jnp.einsum("ai,jb->ijab", problem.R, problem.C_aug @ X @ problem.C_aug.T).reshape(p * q, p * q)
+    return g, 0.5 * (H + H.T)
 
 
 def _log_of_trace(T, gT, HT):
@@ -195,20 +240,23 @@ def _log_of_trace(T, gT, HT):
     return gT / T, HT / T - jnp.outer(gv, gv) / T**2
 
 
-def _log_trace_eig_value(problem: LTRProblem, G, factor: EigenFactor, shift):
-    eye = jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
-    X, rX = _eig_solve(factor, eye, shift=shift)
-    T = jnp.trace(X)
-    return jnp.log(T), rX, (X, T)
+def _eye_like(A):
+    return jnp.eye(A.shape[-1], dtype=A.dtype)
 
 
-def _log_trace_eig_derivatives(problem: LTRProblem, G, factor: EigenFactor, shift, aux):
-    X, T = aux
-    _, gT, HT, rS = _trace_derivatives(factor, problem.B_aug, problem.C_aug, shift, X)
-    return _log_of_trace(T, gT, HT), rS
+def _log_trace_system(problem: LTRProblem, G, factor: EigenFactor, shift):
+    return None, _eye_like(factor.A), *_shifted(factor, shift)
 
 
-def _cayley_log_trace_eig_value(problem: LTRProblem, G, factor: EigenFactor, radius):
+def _log_trace_tangent(problem: LTRProblem, prep, S):
+    return problem.B_aug, problem.C_aug, -S @ problem.B_aug
+
+
+def _log_trace_finish(problem: LTRProblem, prep, X, S, g, H):
+    return _log_of_trace(jnp.trace(X), g, H)
+
+
+def _cayley_system(problem: LTRProblem, G, factor: EigenFactor, radius):
     """log trace X_r, Cay X_r + X_r Cay^T + I = 0, Cay = (M - I)^-1 (M + I), M = A_c / radius.
 
     Cay = I + 2 N with N = (M - I)^-1 has the eigenvectors of A_c and the
@@ -219,35 +267,46 @@ def _cayley_log_trace_eig_value(problem: LTRProblem, G, factor: EigenFactor, rad
     (2 / r^2)(N B~ E2 C~ N B~ E1 C~ N + (1 <-> 2)), adds to the Hessian of
     trace X_r the term (4 / r^2)(P_ja Z_bi + P_bi Z_ja), P = C^ X_r S_r N B~,
     Z = C^ B~ (S_r the adjoint solution), at the unit gains E1 = e_i e_j^T,
-    E2 = e_a e_b^T (`_cayley_log_trace_eig_derivatives`).
+    E2 = e_a e_b^T (`_cayley_finish`).
     """
-    eye = jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
+    eye = _eye_like(factor.A)
     N = jnp.linalg.solve(factor.A / radius - eye, eye)
-    cay = EigenFactor(eye + 2.0 * N, (factor.lam + radius) / (factor.lam - radius), factor.V, factor.Vinv)
-    X, rX = _eig_solve(cay, eye)
-    T = jnp.trace(X)
-    return jnp.log(T), rX, (N, cay, X, T)
+    return (N, radius), eye, (factor.lam + radius) / (factor.lam - radius), eye + 2.0 * N
 
 
-def _cayley_log_trace_eig_derivatives(problem: LTRProblem, G, factor: EigenFactor, radius, aux):
+def _cayley_tangent(problem: LTRProblem, prep, S):
+    N, radius = prep
+    B_t = -(2.0 / radius) * N @ problem.B_aug
+    return B_t, problem.C_aug @ N, -S @ B_t
+
+
+def _cayley_finish(problem: LTRProblem, prep, X, S, g, H):
+    N, radius = prep
     B, C = problem.B_aug, problem.C_aug
-    p, q = G.shape
-    N, cay, X, T = aux
+    p, q = B.shape[1], C.shape[0]
     C_eff = C @ N
-    Sm, gT, HT, rS = _trace_derivatives(cay, -(2.0 / radius) * N @ B, C_eff, 0.0, X)
-    P, Z = C_eff @ X @ Sm @ N @ B, C_eff @ B
+    P, Z = C_eff @ X @ S @ N @ B, C_eff @ B
     extra = jnp.einsum("ja,bi->ijab", P, Z) + jnp.einsum("bi,ja->ijab", P, Z)
-    HT = HT + (4.0 / radius**2) * extra.reshape(p * q, p * q)
-    return _log_of_trace(T, gT, 0.5 * (HT + HT.T)), rS
+    H = H + (4.0 / radius**2) * extra.reshape(p * q, p * q)
+    return _log_of_trace(jnp.trace(X), g, 0.5 * (H + H.T))
 
 
-#: The eigen-basis terms in two phases, kind -> (value, derivatives):
-#: value(problem, G, factor, parameter) -> (value, relative residual, aux);
-#: derivatives(problem, G, factor, parameter, aux) -> ((gradient, Hessian), relative residual).
+def _cost_adjoint(problem, prep):
+    return prep[1]
+
+
+def _identity_adjoint(problem, prep):
+    return _eye_like(problem.A_aug)
+
+
+#: The eigen-basis terms, kind -> `_EigTerm`.
 _EIG_TERMS = {
-    "cost": (_cost_eig_value, _cost_eig_derivatives),
-    "log_trace": (_log_trace_eig_value, _log_trace_eig_derivatives),
-    "cayley_log_trace": (_cayley_log_trace_eig_value, _cayley_log_trace_eig_derivatives),
+    "cost": _EigTerm(_cost_system, lambda prep, X: jnp.trace(prep[1] @ X), _cost_adjoint, _cost_tangent,
+                     _cost_finish),
+    "log_trace": _EigTerm(_log_trace_system, lambda prep, X: jnp.log(jnp.trace(X)), _identity_adjoint,
+                          _log_trace_tangent, _log_trace_finish),
+    "cayley_log_trace": _EigTerm(_cayley_system, lambda prep, X: jnp.log(jnp.trace(X)), _identity_adjoint,
+                                 _cayley_tangent, _cayley_finish),
 }
 
 
@@ -305,7 +364,7 @@ def _log_trace_kron(problem: LTRProblem, G, shift):
 
 
 def _cayley_log_trace_kron(problem: LTRProblem, G, radius):
-    """The Cayley barrier of `_cayley_log_trace_eig_value` by ``jax.hessian`` through `solve_lyapunov` (the fallback)."""
+    """The Cayley barrier of `_cayley_system` by ``jax.hessian`` through `solve_lyapunov` (the fallback)."""
     eye = jnp.eye(problem.A_aug.shape[0], dtype=G.dtype)
 
     def f(G):
@@ -366,9 +425,12 @@ def term_values(
         residual of their solves, and the solutions the second phase reuses.
     """
     _check_terms(terms)
-    parts = [_EIG_TERMS[kind][0](problem, G, factor, parameter) for kind, parameter in terms]
-    return TermValues(tuple(v for v, _, _ in parts), jnp.max(jnp.stack([r for _, r, _ in parts])),
-                      tuple(aux for _, _, aux in parts))
+    systems = [_EIG_TERMS[kind].system(problem, G, factor, parameter) for kind, parameter in terms]
+    preps = tuple(s[0] for s in systems)
+    Q, lam, A_t = (jnp.stack([s[i] for s in systems]) for i in (1, 2, 3))
+    X, residual, F = _eig_solve_stacked(factor.V, factor.Vinv, Q, lam, A_t)
+    values = tuple(_EIG_TERMS[kind].value(prep, X[k]) for k, ((kind, _), prep) in enumerate(zip(terms, preps)))
+    return TermValues(values, residual, (preps, X, F, lam, A_t))
 
 
 def term_derivatives(
@@ -396,12 +458,22 @@ def term_derivatives(
     """
     if solver not in ("auto", "eig"):
         raise ValueError(f"solver must be 'auto' or 'eig' here, got {solver!r}")
-    parts = [_EIG_TERMS[kind][1](problem, G, factor, parameter, aux)
-             for (kind, parameter), aux in zip(terms, first.aux)]
-    out = tuple((v, g, H) for v, ((g, H), _) in zip(first.values, parts))
+    preps, X, F, lam, A_t = first.aux
+    kinds = [_EIG_TERMS[kind] for kind, _ in terms]
+    V, W = factor.V, factor.Vinv
+    Q_s = jnp.stack([t.adjoint(problem, prep) for t, prep in zip(kinds, preps)])
+    S, residual_S, _ = _eig_solve_stacked(V, W, Q_s, lam, A_t, transpose=True)
+    tangents = [t.tangent(problem, prep, S[k]) for k, (t, prep) in enumerate(zip(kinds, preps))]
+    B_t, C_t, U = (jnp.stack([tg[i] for tg in tangents]) for i in range(3))
+    XCt = X @ jnp.swapaxes(C_t, -1, -2)
+    g = 2.0 * jnp.einsum("kni,knj->kij", U, XCt)
+    H = jax.vmap(_pair_hessian)(jnp.einsum("ij,kjl->kil", W, B_t), jnp.einsum("ij,kjl->kil", W, XCt),
+                                jnp.einsum("ji,kjl->kil", V, U), jnp.einsum("ji,klj->kil", V, C_t), F)
+    out = tuple((first.values[k], *t.finish(problem, preps[k], X[k], S[k], g[k], H[k]))
+                for k, t in enumerate(kinds))
     if solver == "eig":
         return out
-    residual = jnp.maximum(first.residual, jnp.max(jnp.stack([r for _, r in parts])))
+    residual = jnp.maximum(first.residual, residual_S)
     accurate = (residual <= EIGEN_RESIDUAL_TOLERANCE) & (_eig_condition(factor) <= EIGENVECTOR_CONDITION_LIMIT)
     return jax.lax.cond(accurate | skip_fallback, lambda: out, lambda: _by_kron(problem, G, terms))
 

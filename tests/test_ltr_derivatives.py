@@ -130,18 +130,14 @@ def test_eig_solve_residual_and_condition():
 
 
 def test_auto_solver_falls_back_to_kronecker(problem_and_start, monkeypatch):
-    # An eigen-basis cost term made wrong (doubled) and flagged inaccurate (residual 1): "auto"
-    # must return the Kronecker numbers, "eig" the wrong ones.
+    # An eigen-basis cost term made wrong (doubled) and every residual counted as inaccurate (tolerance
+    # below zero): "auto" must return the Kronecker numbers, "eig" the wrong ones.
     problem, G = problem_and_start
     terms = (("cost", 0.0), ("log_trace", MARGIN))
     kron = derivatives(problem, G, terms, solver="kron")
-    real_value, real_derivatives = ltr_derivatives._EIG_TERMS["cost"]
-
-    def wrong_value(*args):
-        value, _, aux = real_value(*args)
-        return 2.0 * value, jnp.asarray(1.0), aux
-
-    monkeypatch.setitem(ltr_derivatives._EIG_TERMS, "cost", (wrong_value, real_derivatives))
+    real = ltr_derivatives._EIG_TERMS["cost"]
+    monkeypatch.setitem(ltr_derivatives._EIG_TERMS, "cost", real._replace(value=lambda prep, X: 2.0 * real.value(prep, X)))
+    monkeypatch.setattr(ltr_derivatives, "EIGEN_RESIDUAL_TOLERANCE", -1.0)
     auto = derivatives(problem, G, terms, solver="auto")
     eig = derivatives(problem, G, terms, solver="eig")
     for a, b in zip(jax.tree_util.tree_leaves(auto), jax.tree_util.tree_leaves(kron)):
