@@ -16,8 +16,9 @@ feasibility test), the Lyapunov equation A_s X + X A_s^T + Q = 0 is solved by
 
     X = V [-(V^-1 Q V^-T) / D] V^T,   D_ij = lambda_i + lambda_j + 2 shift,
 
-and its transpose by X = V^-T [-(V^T Q V) / D] V^-1, each followed by two
-steps of iterative refinement on the real residual (O(n^3) per solve instead
+and its transpose by X = V^-T [-(V^T Q V) / D] V^-1, each followed by up to two
+steps of iterative refinement on the real residual, until the relative residual
+is at rounding level (O(n^3) per solve instead
 of the O(n^6) of a Kronecker factorisation). The derivative of the gradient
 along the unit gain E_ij = e_i e_j^T (dA = -b_i c_j^T, b_i a column of B~, c_j a
 row of C~) needs the tangents dL and dS of rank-two right-hand sides, whose
@@ -81,6 +82,9 @@ SOLVERS = ("auto", "eig", "kron")
 
 #: Relative residual above which ``solver="auto"`` falls back to the Kronecker solve.
 EIGEN_RESIDUAL_TOLERANCE = 1e-10
+#: Relative residual at which the iterative refinement of an eigen-basis solve stops: a few roundings of
+#: the residual's own computation, below which a refinement step cannot improve X.
+REFINEMENT_TOLERANCE = 4 * float(jnp.finfo(jnp.float64).eps)
 #: Condition number of the eigenvector matrix above which ``solver="auto"`` falls back: the value
 #: and gradient come from refined solves (accurate to their residual), the Hessian's contractions
 #: are not refined and carry an error of about cond(V)^2 eps, 1e-2 relative at this limit.
@@ -125,7 +129,10 @@ def _eig_solve_stacked(V, W, Q, lam, A, *, transpose=False, refine=2):
         lam: (k, n) the eigenvalues of each A_k.
         A: (k, n, n) the A_k (for the refinement's real residual).
         transpose: solve the transposed equations.
-        refine: steps of iterative refinement on the real residual.
+        refine: at most this many steps of iterative refinement on the real
+            residual, stopped once the relative residual (of the whole stack) is at
+            most `REFINEMENT_TOLERANCE` (at the points of the paper problem the
+            unrefined solve is already there: 1e-17 to 4e-16).
 
     Returns:
         (X (k, n, n), the largest relative residual
@@ -143,18 +150,20 @@ def _eig_solve_stacked(V, W, Q, lam, A, *, transpose=False, refine=2):
         def once(R):
             return jnp.einsum("ij,kjl,ml->kim", V, -jnp.einsum("ij,kjl,ml->kim", W, R, W) * F, V).real
 
-    def residual(X):
-        return Q + A @ X + X @ jnp.swapaxes(A, -1, -2)
-
-    X = once(Q)
-    for _ in range(refine):
-        X = X + once(residual(X))
-
     def peak(M):
         return jnp.max(jnp.abs(M), axis=(-2, -1))
 
-    relative = peak(residual(X)) / (peak(Q) + 2 * peak(A) * peak(X))
-    return X, jnp.max(relative), F
+    def refined(X):
+        R = Q + A @ X + X @ jnp.swapaxes(A, -1, -2)
+        return X, R, jnp.max(peak(R) / (peak(Q) + 2 * peak(A) * peak(X)))
+
+    def step(carry):
+        X, R, _, k = carry
+        return *refined(X + once(R)), k + 1
+
+    X, _, relative, _ = jax.lax.while_loop(lambda c: (c[3] < refine) & (c[2] > REFINEMENT_TOLERANCE), step,
+                                           (*refined(once(Q)), 0))
+    return X, relative, F
 
 
 def _eig_solve(factor: EigenFactor, Q, *, shift=0.0, transpose=False, refine=2):

@@ -129,6 +129,29 @@ def test_eig_solve_residual_and_condition():
     assert float(_eig_condition(eigen_factor(J))) > ltr_derivatives.EIGENVECTOR_CONDITION_LIMIT
 
 
+def test_eig_solve_refines_only_above_rounding():
+    # The refinement stops once the relative residual is at most REFINEMENT_TOLERANCE (4 eps): a solve
+    # already there is returned unrefined (bitwise the refine=0 solution), one above it is refined
+    # until it is below. Loops A = S diag(lam) S^-1 with eigenvector matrices S of condition 1e2.
+    rng = np.random.default_rng(5)
+    tol = ltr_derivatives.REFINEMENT_TOLERANCE
+    refined, unrefined = 0, 0
+    for _ in range(6):
+        S = (np.linalg.qr(rng.normal(size=(12, 12)))[0] @ np.diag(np.logspace(0, -2, 12))
+             @ np.linalg.qr(rng.normal(size=(12, 12)))[0])
+        factor = eigen_factor(jnp.asarray(S @ np.diag(-np.linspace(0.5, 3, 12)) @ np.linalg.inv(S)))
+        X0, r0 = _eig_solve(factor, jnp.eye(12), refine=0)
+        X, r = _eig_solve(factor, jnp.eye(12))
+        assert float(r) <= tol
+        if float(r0) <= tol:
+            unrefined += 1
+            assert bool(jnp.all(X == X0))
+        else:
+            refined += 1
+            assert float(r) < float(r0)
+    assert refined >= 1 and unrefined >= 1, (refined, unrefined)
+
+
 def test_auto_solver_falls_back_to_kronecker(problem_and_start, monkeypatch):
     # An eigen-basis cost term made wrong (doubled) and every residual counted as inaccurate (tolerance
     # below zero): "auto" must return the Kronecker numbers, "eig" the wrong ones.
