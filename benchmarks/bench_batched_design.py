@@ -14,7 +14,7 @@ and is optimised from the same warm start (the stabilising start at q2 = 0):
 Reported: designs per second for the fixed budget, the costs each reaches, how
 many elements converged (relative stationarity <= 1e-6), and the time jflex
 needs until every timed element is at or below the reference's final cost
-(the smallest budget of a ladder 1, 2, 3, 5, ..., 100, 105, ..., 150, 175, 200, 300, 500, 1000 iterations that gets
+(the smallest budget of a ladder 1, 2, 3, 5, ..., 100, 105, ..., 200, 250, 300, 500, 1000 iterations that gets
 there, each budget a separate timed call). Compile time apart.
 
     python benchmarks/bench_batched_design.py [--n 64] [--reference-n 8] [--iterations 30]
@@ -39,7 +39,7 @@ from jflex._multimodel import gain_schedule
 from jflex._optimise import stabilising_start
 from jflex._sweep import CompensatorController
 
-BUDGET_LADDER = (1, 2, 3, 5, 10, 20, 30, 50, 75, *range(100, 151, 5), 175, 200, 300, 500, 1000)
+BUDGET_LADDER = (1, 2, 3, 5, 10, 20, 30, 50, 75, *range(100, 201, 5), 250, 300, 500, 1000)
 
 
 def main(argv=None):
