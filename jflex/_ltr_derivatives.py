@@ -208,8 +208,9 @@ class _EigTerm(NamedTuple):
     - ``value(prep, X) -> value``;
     - ``adjoint(problem, prep) -> Q_s``: the right-hand side of the adjoint
       equation A_t^T S + S A_t + Q_s = 0;
-    - ``tangent(problem, prep, S) -> (B_t, C_t, U)``, U = dQ_t / 2 - S B_t in
-      the form of eq. (22c) (the gradient of the trace is 2 U^T X C_t^T);
+    - ``tangent(problem, prep, S) -> (B_t, C_t, U)``: U = (R G C~)^T - S B~ for
+      J (eq. 22c), -S B_t for a barrier; the gradient of the trace is then
+      2 U^T X C_t^T;
     - ``finish(problem, prep, X, S, gradient, Hessian) -> (gradient, Hessian)``:
       the term's own parts added to those of the trace (the R term of J, the
       log, the Cayley transform's second derivative).
