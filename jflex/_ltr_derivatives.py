@@ -166,14 +166,19 @@ def _eig_solve_stacked(V, W, Q, lam, A, *, transpose=False, refine=2):
     return X, relative, F
 
 
+def _shifted(factor: EigenFactor, shift):
+    """The eigenvalues and the matrix of A + shift I."""
+    return factor.lam + shift, factor.A + shift * jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
+
+
 def _eig_solve(factor: EigenFactor, Q, *, shift=0.0, transpose=False, refine=2):
     """X with A_s X + X A_s^T + Q = 0 (A_s^T X + X A_s + Q = 0 if transpose), A_s = A + shift I.
 
     Returns:
         (X, relative residual max|Q + A_s X + X A_s^T| / (max|Q| + 2 max|A_s| max|X|)).
     """
-    As = factor.A + shift * jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
-    X, residual, _ = _eig_solve_stacked(factor.V, factor.Vinv, Q[None], (factor.lam + shift)[None], As[None],
+    lam, As = _shifted(factor, shift)
+    X, residual, _ = _eig_solve_stacked(factor.V, factor.Vinv, Q[None], lam[None], As[None],
                                         transpose=transpose, refine=refine)
     return X[0], residual
 
@@ -221,10 +226,6 @@ class _EigTerm(NamedTuple):
     adjoint: Any
     tangent: Any
     finish: Any
-
-
-def _shifted(factor: EigenFactor, shift):
-    return factor.lam + shift, factor.A + shift * jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
 
 
 def _cost_system(problem: LTRProblem, G, factor: EigenFactor, shift):
@@ -305,6 +306,10 @@ def _cost_adjoint(problem, prep):
     return prep[1]
 
 
+def _log_trace_value(prep, X):
+    return jnp.log(jnp.trace(X))
+
+
 def _identity_adjoint(problem, prep):
     return _eye_like(problem.A_aug)
 
@@ -313,10 +318,10 @@ def _identity_adjoint(problem, prep):
 _EIG_TERMS = {
     "cost": _EigTerm(_cost_system, lambda prep, X: jnp.trace(prep[1] @ X), _cost_adjoint, _cost_tangent,
                      _cost_finish),
-    "log_trace": _EigTerm(_log_trace_system, lambda prep, X: jnp.log(jnp.trace(X)), _identity_adjoint,
-                          _log_trace_tangent, _log_trace_finish),
-    "cayley_log_trace": _EigTerm(_cayley_system, lambda prep, X: jnp.log(jnp.trace(X)), _identity_adjoint,
-                                 _cayley_tangent, _cayley_finish),
+    "log_trace": _EigTerm(_log_trace_system, _log_trace_value, _identity_adjoint, _log_trace_tangent,
+                          _log_trace_finish),
+    "cayley_log_trace": _EigTerm(_cayley_system, _log_trace_value, _identity_adjoint, _cayley_tangent,
+                                 _cayley_finish),
 }
 
 
