@@ -41,6 +41,7 @@ from ._compensator import CompensatorStructure
 from ._dynamics import ArmModel, arm_model
 from ._fast import FastSubsystem, fast_subsystem_from_primed
 from ._params import ArmParams
+from ._report import write_csv
 from ._robustness import _loop_state_space, margins_from_sigma, min_sigma_over_frequency
 from ._timescale import fast_subsystem, two_time_scale
 
@@ -691,16 +692,10 @@ def _result(out: dict, kind: str, **coords) -> SweepResult:
 
 
 def write_sweep_csv(path: str, results: list[SweepResult]) -> str:
-    """Write one row per (grid point, design) with the columns `SWEEP_CSV_COLUMNS` (atomically)."""
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(SWEEP_CSV_COLUMNS))
-        writer.writeheader()
-        for result in results:
-            for row in result.rows():
-                writer.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
-    os.replace(tmp, path)
-    return path
+    """Write one row per (grid point, design) with the columns `SWEEP_CSV_COLUMNS` (atomically; floats as repr)."""
+    rows = [{k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()}
+            for result in results for row in result.rows()]
+    return write_csv(path, rows, list(SWEEP_CSV_COLUMNS))
 
 
 def read_sweep_csv(path: str) -> dict[str, dict[str, np.ndarray]]:
