@@ -309,8 +309,13 @@ def solve_lyapunov(
 # --------------------------------------------------------------------------- Riccati
 
 
+@jax.jit
 def _matrix_sign(Z):
-    """Newton iteration for sign(Z) with determinant scaling; returns (sign(Z), converged)."""
+    """Newton iteration for sign(Z) with determinant scaling; returns (sign(Z), converged).
+
+    Compiled: called eagerly (from `solve_care` outside jit), its `lax.while_loop` on fresh
+    closures would otherwise be traced and compiled again at every call.
+    """
     N = Z.shape[0]
     tol = 10 * N * jnp.finfo(Z.dtype).eps
 

@@ -71,6 +71,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Complex, Float
@@ -493,6 +494,7 @@ def term_derivatives(
     return jax.lax.cond(accurate | skip_fallback, lambda: out, lambda: _by_kron(problem, G, terms))
 
 
+@eqx.filter_jit
 def derivatives(
     problem: LTRProblem,
     G: Float[Array, "p q"],
@@ -521,6 +523,10 @@ def derivatives(
         One (value, gradient of the shape of G, Hessian (p q, p q)) per term.
         No stability test: for an unstable loop the numbers are those of the
         linear equations (the caller tests feasibility).
+
+    Compiled (``equinox.filter_jit``; the kinds, solver and Python-float
+    parameters static): called eagerly, its refinement loop and fallback
+    conditional would otherwise be traced and compiled again at every call.
     """
     _check_solver(solver)
     _check_terms(terms)

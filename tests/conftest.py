@@ -4,6 +4,9 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import contextlib
+import logging
+
 import numpy as np
 import pytest
 
@@ -41,3 +44,36 @@ def paper_mu_model(paper_mu_params):
     import jflex
 
     return jflex.arm_model(paper_mu_params)
+
+
+class _CompileCounter(logging.Handler):
+    def __init__(self):
+        super().__init__()
+        self.compiled = []
+
+    def emit(self, record):
+        message = record.getMessage()
+        if message.startswith("Compiling "):
+            self.compiled.append(message[:120])
+
+
+@pytest.fixture
+def count_compiles():
+    """A context manager: ``with count_compiles() as compiled:`` lists the XLA compilations inside it.
+
+    It reads JAX's own log of compilations (``jax.log_compiles``): one
+    "Compiling <name> ..." record per executable built.
+    """
+
+    @contextlib.contextmanager
+    def counting():
+        handler = _CompileCounter()
+        logger = logging.getLogger("jax")
+        logger.addHandler(handler)
+        try:
+            with jax.log_compiles(True):
+                yield handler.compiled
+        finally:
+            logger.removeHandler(handler)
+
+    return counting

@@ -201,6 +201,26 @@ def test_care_unstable_open_loop_undamped():
     assert _rel(P, sl.solve_continuous_are(A, B, Q, R)) < 1e-9
 
 
+def test_eager_solves_do_not_recompile(systems, count_compiles):
+    """A second eager call with new values of the same shapes compiles nothing.
+
+    solve_care's sign iteration is a `lax.while_loop`; called eagerly on a fresh closure it was
+    traced and compiled again at every call (0.2 s each, and the process grew), until
+    `_linalg._matrix_sign` was compiled once. Same check for the two Lyapunov methods.
+    """
+    s = systems[8]
+    A_cl = s["A"] - s["B"] @ lqr(s["A"], s["B"], s["Q"], s["R"])[0]
+    for method in ("kron", "sign"):
+        solve_lyapunov(A_cl, s["Q"], method=method)
+    inputs = [(np.asarray(s["Q"]) * scale, np.asarray(A_cl) * scale) for scale in (1.0 + 1e-9, 1.0 - 1e-9)]
+    with count_compiles() as compiled:
+        for Q, A in inputs:
+            jax.block_until_ready(lqr(s["A"], s["B"], Q, s["R"]))
+            for method in ("kron", "sign"):
+                jax.block_until_ready(solve_lyapunov(A, s["Q"], method=method))
+    assert compiled == []
+
+
 @pytest.fixture(scope="session")
 def lqr_problem(systems, rng):
     s = systems[8]

@@ -155,19 +155,37 @@ def test_eig_solve_refines_only_above_rounding():
 def test_auto_solver_falls_back_to_kronecker(problem_and_start, monkeypatch):
     # An eigen-basis cost term made wrong (doubled) and every residual counted as inaccurate (tolerance
     # below zero): "auto" must return the Kronecker numbers, "eig" the wrong ones.
+    # `derivatives` is compiled and cached: the patches are seen by its uncompiled function only.
     problem, G = problem_and_start
     terms = (("cost", 0.0), ("log_trace", MARGIN))
-    kron = derivatives(problem, G, terms, solver="kron")
+    uncompiled = derivatives.__wrapped__
+    kron = uncompiled(problem, G, terms, solver="kron")
     real = ltr_derivatives._EIG_TERMS["cost"]
     monkeypatch.setitem(ltr_derivatives._EIG_TERMS, "cost", real._replace(value=lambda prep, X: 2.0 * real.value(prep, X)))
     monkeypatch.setattr(ltr_derivatives, "EIGEN_RESIDUAL_TOLERANCE", -1.0)
-    auto = derivatives(problem, G, terms, solver="auto")
-    eig = derivatives(problem, G, terms, solver="eig")
+    auto = uncompiled(problem, G, terms, solver="auto")
+    eig = uncompiled(problem, G, terms, solver="eig")
     for a, b in zip(jax.tree_util.tree_leaves(auto), jax.tree_util.tree_leaves(kron)):
         assert _rel(a, b) < 1e-10
     assert abs(float(eig[0][0]) / float(kron[0][0]) - 2.0) < 1e-10
     with pytest.raises(ValueError, match="solver must be one of"):
         derivatives(problem, G, terms, solver="schur")
+
+
+def test_eager_calls_do_not_recompile(problem_and_start, count_compiles):
+    # Called outside jit, the eigen-basis derivatives (a refinement while_loop and the Kronecker
+    # fallback cond, on fresh closures) were traced and compiled again at every call: about 1 s and
+    # 9 MB each (measured: 300 calls of cost_derivatives grew the process from 0.6 to 3.2 GB). A
+    # second call with new values of the same shapes must compile nothing.
+    problem, G = problem_and_start
+    cost_derivatives(problem, G)
+    log_trace_derivatives(problem, G, shift=MARGIN)
+    gains = [jnp.asarray(np.asarray(G) * scale) for scale in (1.0 + 1e-9, 1.0 - 1e-9)]
+    with count_compiles() as compiled:
+        for Gs in gains:
+            jax.block_until_ready(cost_derivatives(problem, Gs))
+            jax.block_until_ready(log_trace_derivatives(problem, Gs, shift=MARGIN))
+    assert compiled == []
 
 
 def test_stabilising_function_near_zero_gain(problem_and_start):
