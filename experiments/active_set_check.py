@@ -19,12 +19,15 @@ point is projected back onto the face by Newton steps on the two constraints
 (to 1e-10 inside both). A step is kept if J falls by at least a tenth of the
 predicted decrease.
 
-If the end point were near a KKT point, J would settle and the KKT residual
-(`jflex.kkt_residual`) would fall. Prints J, the residual, the multipliers and
-the extreme eigenvalues of the reduced Hessian every ``--every`` iterations;
-with ``--out DIR`` it writes DIR/active_set_check.csv.
+Where J settles, the KKT residual (`jflex.kkt_residual`) falls. Prints J, the
+residual, the multipliers and the extreme eigenvalues of the reduced Hessian
+every ``--every`` iterations; with ``--out DIR`` it writes
+DIR/active_set_check.csv. Measured (README): J falls steadily for about 3000
+steps (18.12559 to 18.11123) and settles from about 3250 on, at J 18.11120426
+with KKT residual 2.5e-8, both multipliers positive: a KKT point of the bounded
+problem (0.15 s per step; 400 steps, the old default, stop in the descent).
 
-    python experiments/active_set_check.py [--iterations 400] [--every 25] [--out DIR]
+    python experiments/active_set_check.py [--iterations 4000] [--every 250] [--out DIR]
 """
 
 from __future__ import annotations
@@ -122,8 +125,8 @@ def check_derivatives(face, G, seed=0, step=1e-5):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--iterations", type=int, default=400)
-    ap.add_argument("--every", type=int, default=25)
+    ap.add_argument("--iterations", type=int, default=4000)
+    ap.add_argument("--every", type=int, default=250)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     system = jflex.paper_fast_subsystem()
