@@ -102,7 +102,7 @@ class EigenFactor(NamedTuple):
 
 
 def eigen_factor(A: Float[Array, "n n"]) -> EigenFactor:
-    """The eigendecomposition of A (for `_eig_solve`)."""
+    """The eigendecomposition of A (for `_eig_solve_stacked`)."""
     lam, V = jnp.linalg.eig(A)
     return EigenFactor(A, lam, V, jnp.linalg.inv(V))
 
@@ -170,18 +170,6 @@ def _eig_solve_stacked(V, W, Q, lam, A, *, transpose=False, refine=2):
 def _shifted(factor: EigenFactor, shift):
     """The eigenvalues and the matrix of A + shift I."""
     return factor.lam + shift, factor.A + shift * jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
-
-
-def _eig_solve(factor: EigenFactor, Q, *, shift=0.0, transpose=False, refine=2):
-    """X with A_s X + X A_s^T + Q = 0 (A_s^T X + X A_s + Q = 0 if transpose), A_s = A + shift I.
-
-    Returns:
-        (X, relative residual max|Q + A_s X + X A_s^T| / (max|Q| + 2 max|A_s| max|X|)).
-    """
-    lam, As = _shifted(factor, shift)
-    X, residual, _ = _eig_solve_stacked(factor.V, factor.Vinv, Q[None], lam[None], As[None],
-                                        transpose=transpose, refine=refine)
-    return X[0], residual
 
 
 def _pair_hessian(beta, eta, nu, gamma, F):
@@ -283,21 +271,20 @@ def _cayley_system(problem: LTRProblem, G, factor: EigenFactor, radius):
     """
     eye = _eye_like(factor.A)
     N = jnp.linalg.solve(factor.A / radius - eye, eye)
-    return (N, radius), eye, (factor.lam + radius) / (factor.lam - radius), eye + 2.0 * N
+    prep = (N @ problem.B_aug, problem.C_aug @ N, radius)
+    return prep, eye, (factor.lam + radius) / (factor.lam - radius), eye + 2.0 * N
 
 
 def _cayley_tangent(problem: LTRProblem, prep, S):
-    N, radius = prep
-    B_t = -(2.0 / radius) * N @ problem.B_aug
-    return B_t, problem.C_aug @ N, -S @ B_t
+    NB, CN, radius = prep
+    B_t = -(2.0 / radius) * NB
+    return B_t, CN, -S @ B_t
 
 
 def _cayley_finish(problem: LTRProblem, prep, X, S, g, H):
-    N, radius = prep
-    B, C = problem.B_aug, problem.C_aug
-    p, q = B.shape[1], C.shape[0]
-    C_eff = C @ N
-    P, Z = C_eff @ X @ S @ N @ B, C_eff @ B
+    NB, CN, radius = prep
+    p, q = problem.B_aug.shape[1], problem.C_aug.shape[0]
+    P, Z = CN @ X @ S @ NB, CN @ problem.B_aug
     extra = jnp.einsum("ja,bi->ijab", P, Z) + jnp.einsum("bi,ja->ijab", P, Z)
     H = H + (4.0 / radius**2) * extra.reshape(p * q, p * q)
     return _log_of_trace(jnp.trace(X), g, 0.5 * (H + H.T))

@@ -874,7 +874,7 @@ def _mc_direction(problem, G):
 
 @eqx.filter_jit
 def _mc_abscissa(problem, G):
-    return jnp.max(jnp.real(_eigvals(closed_loop(problem, G))))
+    return spectral_abscissa(closed_loop(problem, G))
 
 
 @eqx.filter_jit

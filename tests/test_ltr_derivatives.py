@@ -14,7 +14,8 @@ from jflex._compensator import ltr_cost
 import jflex._ltr_derivatives as ltr_derivatives
 from jflex._ltr_derivatives import (
     _eig_condition,
-    _eig_solve,
+    _eig_solve_stacked,
+    _shifted,
     cost_derivatives,
     derivatives,
     eigen_factor,
@@ -108,6 +109,15 @@ def test_cayley_barrier_derivatives_equal_autodiff(problem_and_start, factor):
     assert abs(float(b) - float(f(G))) <= 1e-12 * abs(float(f(G)))
     assert _rel(g, jax.grad(f)(G)) < 1e-10
     assert _rel(H, jax.hessian(f)(G).reshape(G.size, G.size)) < 1e-9
+
+
+def _eig_solve(factor, Q, *, shift=0.0, transpose=False, refine=2):
+    """One equation A_s X + X A_s^T + Q = 0 (transposed if asked), A_s = A + shift I, by the library's
+    stacked eigen-basis solve: (X, its relative residual)."""
+    lam, As = _shifted(factor, shift)
+    X, residual, _ = _eig_solve_stacked(factor.V, factor.Vinv, Q[None], lam[None], As[None],
+                                        transpose=transpose, refine=refine)
+    return X[0], residual
 
 
 def test_eig_solve_residual_and_condition():
