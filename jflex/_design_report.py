@@ -148,7 +148,7 @@ def paper_fast_design_section(system=None, quick: bool = False, *, bounded: bool
             entry = compensator_entry(system, design, structure, mc=mc)
             if np.isfinite(design.cost):
                 entry["moerder_calise_fixed_point_change"] = moerder_calise_fixed_point_test(
-                    problem, design.G, margin=CANONICAL["margin"])
+                    problem, design.G, margin=CANONICAL["margin"], max_pole_magnitude=bound)
             section["compensators"].append(entry)
     section["wall_time_s"] = time.perf_counter() - t0
     return section

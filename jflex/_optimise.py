@@ -66,6 +66,9 @@ from ._compensator import (
 )
 from ._linalg import solve_lyapunov, spectral_abscissa
 from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
+from ._trust_region import trust_region_step_eigh as _trust_region_step_eigh
+from ._active_set import CONSTRAINTS as FACE_CONSTRAINTS
+from ._active_set import face_newton
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -220,35 +223,6 @@ def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
 
 
 # --------------------------------------------------------------------------- trust-region Newton
-
-
-def _trust_region_step(g, H, radius):
-    """Exact solution of min g.p + p.H p / 2 over |p| <= radius (Moré-Sorensen, bisection on lambda)."""
-    return _trust_region_step_eigh(g, jnp.linalg.eigh(0.5 * (H + H.T)), radius)
-
-
-def _trust_region_step_eigh(g, eigh, radius):
-    """`_trust_region_step` from ``eigh`` = (e, V), the eigendecomposition of the symmetric H."""
-    e, V = eigh
-    gp = V.T @ g
-    lo = jnp.maximum(0.0, -e[0])
-    lo = lo + 1e-12 * jnp.maximum(1.0, jnp.max(jnp.abs(e)))
-
-    def norm(lam):
-        return jnp.linalg.norm(gp / (e + lam))
-
-    hi = lo + jnp.linalg.norm(g) / radius + 1.0
-
-    def body(_, bracket):
-        a, b = bracket
-        mid = jnp.sqrt(a * b)
-        too_long = norm(mid) > radius
-        return jnp.where(too_long, mid, a), jnp.where(too_long, b, mid)
-
-    newton_ok = (e[0] > 0) & (jnp.linalg.norm(gp / jnp.where(e > 0, e, 1.0)) <= radius)
-    lam = jnp.where(norm(lo) <= radius, lo, jax.lax.fori_loop(0, 80, body, (lo, hi))[1])
-    lam = jnp.where(newton_ok, 0.0, lam)
-    return -V @ (gp / (e + lam))
 
 
 def _scaled_eigh(H, scale):
@@ -873,8 +847,10 @@ def _mc_direction(problem, G):
 
 
 @eqx.filter_jit
-def _mc_abscissa(problem, G):
-    return spectral_abscissa(closed_loop(problem, G))
+def _mc_spectrum(problem, G):
+    """(spectral abscissa, largest pole magnitude) of the closed loop."""
+    A_c = closed_loop(problem, G)
+    return spectral_abscissa(A_c), jnp.max(jnp.abs(_eigvals(A_c)))
 
 
 @eqx.filter_jit
@@ -887,6 +863,7 @@ def moerder_calise(
     G0: Float[ArrayLike, "p q"],
     *,
     margin: float = 0.01,
+    max_pole_magnitude: float | None = None,
     max_iterations: int = 2000,
     tol: float = 1e-12,
 ) -> tuple[Float[Array, "p q"], int, list]:
@@ -894,8 +871,9 @@ def moerder_calise(
 
     G <- G + t (G_MC(G) - G), with G_MC = R^-1 B~^T S L C~^T (C~ L C~^T)^-1
     (the gain solving eq. 22c for S, L frozen at G), t halved from 1 until the
-    loop keeps its margin and J decreases. Stops when the relative decrease of
-    J falls below ``tol`` or no step is accepted.
+    loop keeps its margin (and, if ``max_pole_magnitude`` is given, every pole
+    within it) and J decreases. Stops when the relative decrease of J falls
+    below ``tol`` or no step is accepted.
 
     Returns:
         (G, iterations, history of J).
@@ -909,7 +887,8 @@ def moerder_calise(
         t, accepted = 1.0, False
         while t > 1e-12:
             Gn = G + t * D
-            if float(_mc_abscissa(problem, Gn)) < -margin:
+            alpha, radius = (float(x) for x in _mc_spectrum(problem, Gn))
+            if alpha < -margin and (max_pole_magnitude is None or radius <= max_pole_magnitude):
                 Jn = float(_mc_cost(problem, Gn))
                 if np.isfinite(Jn) and 0 < Jn < J:
                     accepted = True
@@ -925,16 +904,20 @@ def moerder_calise(
     return G, k, history
 
 
-def moerder_calise_fixed_point_test(problem: LTRProblem, G: Float[ArrayLike, "p q"], *, margin: float = 0.01) -> float:
+def moerder_calise_fixed_point_test(
+    problem: LTRProblem, G: Float[ArrayLike, "p q"], *, margin: float = 0.01, max_pole_magnitude: float | None = None
+) -> float:
     """Relative change of J after one safeguarded Moerder-Calise step from G.
 
     At a stationary point the Moerder-Calise gain equals G and J does not move;
-    at a KKT point on the margin the step is blocked by the margin. A value
-    below 1e-6 says that G is a fixed point of the iteration (issue 5).
+    at a KKT point on the margin (or on the pole-magnitude bound, if given)
+    the step is blocked by the constraint. A value below 1e-6 says that G is a
+    fixed point of the iteration (issue 5).
     """
     G = _check_gain(problem, G)
     J0 = float(ltr_cost(problem, G, check=False))
-    G1, _, history = moerder_calise(problem, G, margin=margin, max_iterations=1)
+    G1, _, history = moerder_calise(problem, G, margin=margin, max_pole_magnitude=max_pole_magnitude,
+                                    max_iterations=1)
     return abs(history[-1] - J0) / J0
 
 
@@ -975,6 +958,67 @@ def _resolve_polish(polish, method, G0_given):
     if polish and method != "barrier-newton":
         raise ValueError(f"polish is implemented for method 'barrier-newton' only, not {method!r}")
     return bool(polish)
+
+
+def _resolve_active_set(active_set, method, formulation, max_pole_magnitude):
+    """``active_set=None``: True for barrier-newton on the margin formulation with a pole-magnitude bound."""
+    if active_set is None:
+        return method == "barrier-newton" and formulation == "margin" and max_pole_magnitude is not None
+    if active_set and (method != "barrier-newton" or formulation != "margin"):
+        raise ValueError("active_set is implemented for method 'barrier-newton' on the margin formulation only, "
+                         f"not {method!r} on {formulation!r}")
+    return bool(active_set)
+
+
+#: Rounds of the active-set phase (each a face run with the active set updated after the last).
+ACTIVE_SET_ROUNDS = 3
+
+
+def _defective_note(conditions):
+    worst = max(conditions, key=conditions.get)
+    if conditions[worst] < 1e4:
+        return ""
+    return (f"; the eigenvalue of the {worst} constraint has condition number {conditions[worst]:.1e}: "
+            "it is about to coalesce with another, where the constraint is not smooth")
+
+
+def _active_set_phase(problem, G, margin, max_pole_magnitude):
+    """The final active-set phase of `design_compensator` (its ``active_set``).
+
+    Returns:
+        (G, iterations, notes, history record). G is the face's end point if its J is not higher.
+    """
+    names = _active_constraints(problem, G, margin, max_pole_magnitude, 1e-2)
+    active = tuple(name for name, _, _ in names)
+    if not active:
+        return G, 0, ["active-set phase: no constraint within 1e-2 of its bound, not run"], dict(rounds=[])
+    cost_before = float(ltr_cost(problem, G, check=False))
+    rounds, point, iterations = [], G, 0
+    for _ in range(ACTIVE_SET_ROUNDS):
+        face = face_newton(problem, point, margin=margin, max_pole_magnitude=max_pole_magnitude, active=active)
+        iterations += face.iterations
+        rounds.append(dict(active=list(active), cost=face.cost, stationarity=face.stationarity,
+                           multipliers=face.multipliers, iterations=face.iterations, stalled=face.stalled,
+                           eigenvalue_condition=face.eigenvalue_condition, wall_time_s=face.wall_time_s))
+        point = face.G
+        if face.converged:
+            break
+        # Drop the constraints whose multiplier is negative, add those that became active on the way.
+        near = [name for name, _, _ in _active_constraints(problem, point, margin, max_pole_magnitude, 1e-2)]
+        keep = [name for name in active if face.multipliers[name] >= 0]
+        new = tuple(name for name in FACE_CONSTRAINTS if name in keep or (name in near and name not in active))
+        if not new or new == active:
+            break
+        active = new
+    cost_after = float(ltr_cost(problem, point, check=False))
+    kept = bool(np.isfinite(cost_after) and cost_after <= cost_before * (1 + 1e-12))
+    notes = ["active-set phase: " + "; then ".join(
+        f"face of {', '.join(r['active'])}: {r['iterations']} iterations, stationarity {r['stationarity']:.2e}"
+        + (" (trust region collapsed" + _defective_note(r["eigenvalue_condition"]) + ")" if r["stalled"] else "")
+        for r in rounds)
+        + f"; J {cost_before:.8g} -> {cost_after:.8g}" + ("" if kept else ", not kept")]
+    record = dict(rounds=rounds, cost_before=cost_before, cost_after=cost_after, kept=kept)
+    return (point if kept else G), iterations, notes, record
 
 
 def _resolve_starts(starts, method, G0_given):
@@ -1050,6 +1094,7 @@ def design_compensator(
     starts: int | None = None,
     start_seed: int = 0,
     polish: bool | None = None,
+    active_set: bool | None = None,
     record_iterates: bool = False,
     **options,
 ) -> CompensatorDesign:
@@ -1107,6 +1152,20 @@ def design_compensator(
             it), kept if its J is not higher. Default (None): True when G0 is
             None. With ``record_iterates`` its iterates are recorded even if
             it is not kept.
+        active_set: barrier-newton, margin formulation only: a final phase
+            that holds the constraints active at the end point (within 1e-2
+            of their bound) as equalities and runs trust-region Newton on that
+            face with the exact Hessian of the Lagrangian
+            (`jflex._active_set.face_newton`, at most
+            `jflex._active_set.ACTIVE_SET_MAX_ITERATIONS` iterations; a constraint whose
+            multiplier ends negative is dropped and the phase run once more);
+            kept if J is not higher. It reaches the KKT point that the
+            interior point only approaches (paper problem (2, 2), bound 1000:
+            relative KKT residual 9e-5 -> 1e-7 in about 3400 iterations, 2 s).
+            Default (None): True when ``max_pole_magnitude`` is given. Without
+            the bound it is off: on the paper problem the margin's face holds
+            no minimiser in the valley found (J falls while the gains and the
+            fastest pole grow without bound; README).
         record_iterates: barrier-newton only: keep every iterate, as
             ``history["iterates"]``, a list of (seconds since the call began, G)
             (for time-to-target benchmarks; the costs are not evaluated during
@@ -1136,6 +1195,7 @@ def design_compensator(
         raise ValueError(f"record_iterates is implemented for method 'barrier-newton' only, not {method!r}")
     n_starts = _resolve_starts(starts, method, G0_given)
     do_polish = _resolve_polish(polish, method, G0_given)
+    do_active_set = _resolve_active_set(active_set, method, formulation, max_pole_magnitude)
     if method == "moerder-calise" and formulation != "margin":
         raise ValueError("moerder-calise runs on the margin formulation only")
     start_abscissa = -max(5 * margin, 0.05)  # of the default start and of the perturbed starts
@@ -1184,7 +1244,7 @@ def design_compensator(
                 G, its, more, hist = _run_optax(_Objective(problem, S), S, formulation, margin, max_pole_magnitude,
                                                 run_options, method)
             else:
-                G, its, hist = moerder_calise(problem, S, margin=margin,
+                G, its, hist = moerder_calise(problem, S, margin=margin, max_pole_magnitude=max_pole_magnitude,
                                               max_iterations=run_options.get("max_iterations", 2000))
                 more = []
             runs.append(dict(start=i, plan=plan, options=run_options, G=G, iterations=its, notes=more, history=hist))
@@ -1238,6 +1298,11 @@ def design_compensator(
             notes.extend(more)
         history = dict(_history_dict(history),
                        polish=dict(cost_before=costs[best], cost_after=cost_p, iterations=its, kept=kept))
+    if do_active_set and bool(_feasible(obj0, G, margin, max_pole_magnitude)):
+        G, its, more, record_phase = _active_set_phase(problem, G, margin, max_pole_magnitude)
+        iterations += its
+        notes.extend(more)
+        history = dict(_history_dict(history), active_set=record_phase)
     if record_iterates:
         history["iterates"] = iterates
     return _finalise(problem, G, method=method, formulation=formulation, margin=margin,

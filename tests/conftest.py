@@ -17,6 +17,22 @@ def rng():
 
 
 @pytest.fixture(scope="session")
+def paper_problem():
+    """The paper's LTR problem (2, 2) at rho = 1e-6 (test_compensator.paper_problem_and_start)."""
+    from test_compensator import paper_problem_and_start
+
+    return paper_problem_and_start((2, 2))[0]
+
+
+@pytest.fixture(scope="session")
+def start(paper_problem):
+    """The stabilising start of `paper_problem`."""
+    from test_compensator import paper_problem_and_start
+
+    return paper_problem_and_start((2, 2))[1]
+
+
+@pytest.fixture(scope="session")
 def stated_params():
     """The case-study arm with the stated data (EI = 1 N m^2)."""
     import jflex

@@ -16,19 +16,8 @@ from jflex._optimise import (
     moerder_calise,
 )
 
-from test_compensator import paper_problem_and_start
 
 MARGIN = 0.01
-
-
-@pytest.fixture(scope="session")
-def paper_problem():
-    return paper_problem_and_start((2, 2))[0]
-
-
-@pytest.fixture(scope="session")
-def start():
-    return paper_problem_and_start((2, 2))[1]
 
 
 @pytest.fixture(scope="session")

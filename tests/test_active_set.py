@@ -1,0 +1,166 @@
+"""Tests of the active-set phase (jflex/_active_set.py): eigenvalue derivatives, projection, the bounded design."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from jflex._active_set import (
+    FACE_TARGET,
+    constraint_values,
+    face_constraints,
+    face_newton,
+    project_onto_face,
+)
+from jflex._compensator import closed_loop
+from jflex._ltr_derivatives import eigen_factor
+from jflex._optimise import (
+    _resolve_active_set,
+    design_compensator,
+    kkt_residual,
+    moerder_calise,
+    moerder_calise_fixed_point_test,
+)
+
+
+MARGIN = 0.01
+BOUND = 1000.0
+BOTH = ("margin", "pole_magnitude")
+
+
+@pytest.fixture(scope="session")
+def bounded_design(paper_problem, start):
+    """The bounded paper problem (2, 2) from the default start with a reduced interior-point budget.
+
+    The interior point stops at the iteration limit (J 28.7); the active-set phase then runs.
+    """
+    return design_compensator(paper_problem, None, start, max_pole_magnitude=BOUND, max_iterations=150, max_inner=30)
+
+
+def _scipy_cost(problem, G):
+    """J = trace(Q~ L) by scipy's Bartels-Stewart solver (independent of jflex's solvers)."""
+    A_c = np.asarray(closed_loop(problem, G))
+    C, Gn = np.asarray(problem.C_aug), np.asarray(G)
+    Qt = np.asarray(problem.Q) + C.T @ Gn.T @ np.asarray(problem.R) @ Gn @ C
+    L = scipy.linalg.solve_continuous_lyapunov(A_c, -np.asarray(problem.X0))
+    return float(np.trace(Qt @ L))
+
+
+def test_constraint_derivatives_match_central_differences(paper_problem, start):
+    # First and second directional derivatives of c_m = alpha + margin and c_f = (rho - bound) / bound
+    # (perturbation theory in the eigen basis) against central differences of numpy's eigenvalues along a
+    # random relative direction h E at the start. The differences' truncation error falls as h^2 (exact
+    # derivatives; a wrong one leaves an O(1) error): for the first derivatives 1.3e-4 at h = 1e-3 and
+    # 1.3e-6 at h = 1e-4 for c_m. Tolerances where truncation and rounding are both small (measured
+    # 1.3e-8 and 5.5e-10 at h = 1e-5 for the first; 1.8e-6 (c_m, h = 1e-4) and 2.2e-4 (c_f, h = 1e-3,
+    # whose second difference is 1e-10 of |c_f| ~ 0.9 and loses digits at smaller h) for the second).
+    G = np.asarray(start)
+    E0 = np.random.default_rng(3).standard_normal(G.shape)
+    cons = face_constraints(paper_problem, G, eigen_factor(closed_loop(paper_problem, G)), MARGIN, BOUND, BOTH)
+
+    def c(E):
+        ev = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, G * (1 + E))))
+        return np.array([ev.real.max() + MARGIN, (np.abs(ev).max() - BOUND) / BOUND])
+
+    def errors(h, i):
+        E = h * E0
+        x = E.ravel()
+        plus, centre, minus = c(E), c(0 * E), c(-E)
+        d1 = float(x @ np.asarray(cons.jacobian)[:, i])
+        d2 = float(x @ np.asarray(cons.hessians)[i] @ x)
+        return (abs(d1 - (plus[i] - minus[i]) / 2) / abs(d1),
+                abs(d2 - (plus[i] - 2 * centre[i] + minus[i])) / abs(d2))
+
+    np.testing.assert_allclose(np.asarray(cons.values), c(0 * E0), rtol=1e-12)
+    ratio = errors(1e-3, 0)[0] / errors(1e-4, 0)[0]
+    assert 50 < ratio < 200  # h^2: 100
+    for i in range(2):
+        assert errors(1e-5, i)[0] <= 1e-7
+    assert errors(1e-4, 0)[1] <= 1e-5
+    assert errors(1e-3, 1)[1] <= 1e-3
+
+
+def test_projection_lands_on_the_face(paper_problem, bounded_design):
+    # From a point moved off the face (a relative perturbation of 1e-4 of every gain), six Newton steps put
+    # both constraints back at FACE_TARGET (-1e-10), up to the eigenvalues' rounding at |G| ~ 1e6 (1e-12).
+    G = np.asarray(bounded_design.G) * (1 + 1e-4 * np.random.default_rng(0).standard_normal(bounded_design.G.shape))
+    before = np.asarray(constraint_values(paper_problem, G, MARGIN, BOUND, BOTH))
+    assert np.max(np.abs(before - FACE_TARGET)) > 1e-6
+    P, err = project_onto_face(paper_problem, G, MARGIN, BOUND, BOTH)
+    ev = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, P)))
+    assert abs(ev.real.max() + MARGIN - FACE_TARGET) < 1e-12
+    assert abs((np.abs(ev).max() - BOUND) / BOUND - FACE_TARGET) < 1e-12
+    assert float(err) < 1e-12
+    assert np.max(np.abs(P / G - 1)) < 1e-2  # a nearby point, not a jump
+
+
+def test_bounded_design_reaches_a_kkt_point(paper_problem, bounded_design):
+    # The issue's target: a KKT point to 1e-6 in relative coordinates. `kkt_residual` differentiates J and
+    # the constraints by autodiff, independently of the closed forms the face method uses; the point must be
+    # feasible by numpy's eigenvalues, both constraints active with positive multipliers, its J confirmed by
+    # scipy, and it must be a fixed point of the Moerder-Calise iteration with the same constraints.
+    d = bounded_design
+    assert d.converged, d.message
+    assert "active-set phase" in d.message
+    phase = d.history["active_set"]
+    assert phase["kept"] and phase["cost_after"] < phase["cost_before"]
+    k = kkt_residual(paper_problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND)
+    assert k["kkt"] <= 1e-6 and d.grad_norm <= 1e-6
+    assert set(k["active"]) == set(BOTH) and min(k["multipliers"].values()) > 0
+    ev = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, d.G)))
+    assert -MARGIN - 1e-9 <= ev.real.max() <= -MARGIN * (1 - 1e-9)
+    assert BOUND * (1 - 1e-9) <= np.abs(ev).max() <= BOUND * (1 + 1e-9)
+    assert abs(_scipy_cost(paper_problem, d.G) - d.cost) <= 1e-8 * d.cost
+    assert moerder_calise_fixed_point_test(paper_problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND) < 1e-6
+
+
+def test_bounded_kkt_point_is_a_local_minimum_on_the_face(paper_problem, bounded_design):
+    # Second-order check, independent of the Hessians: feasible points near the end point (random relative
+    # perturbations of 1e-4 and 1e-3, projected back onto the face) have a J (scipy) no lower than its J.
+    G = np.asarray(bounded_design.G)
+    J = _scipy_cost(paper_problem, G)
+    rng = np.random.default_rng(1)
+    for scale in (1e-4, 1e-3):
+        for _ in range(4):
+            P, err = project_onto_face(paper_problem, G * (1 + scale * rng.standard_normal(G.shape)), MARGIN, BOUND,
+                                       BOTH)
+            assert float(err) < 1e-9
+            assert _scipy_cost(paper_problem, P) >= J * (1 - 1e-12)
+
+
+def test_face_newton_stops_at_once_at_its_own_end_point(paper_problem, bounded_design):
+    # Restarted from the KKT point it found, the method is already stationary (no iteration) and the
+    # multipliers agree with those of kkt_residual (least squares there, the same stationarity system).
+    r = face_newton(paper_problem, bounded_design.G, margin=MARGIN, max_pole_magnitude=BOUND)
+    assert r.converged and r.iterations == 0 and r.stationarity <= 1e-7
+    for name, nu in bounded_design.multipliers.items():
+        assert r.multipliers[name] == pytest.approx(nu, rel=1e-4)
+
+
+def test_active_set_resolution_and_errors(paper_problem, start):
+    # Default: on for barrier-newton on the margin formulation with a pole bound, off otherwise.
+    assert _resolve_active_set(None, "barrier-newton", "margin", BOUND)
+    assert not _resolve_active_set(None, "barrier-newton", "margin", None)
+    assert not _resolve_active_set(None, "barrier-newton", "shifted", BOUND)
+    assert not _resolve_active_set(None, "lbfgs", "margin", BOUND)
+    with pytest.raises(ValueError, match="active_set"):
+        design_compensator(paper_problem, "lbfgs", start, active_set=True)
+    with pytest.raises(ValueError, match="max_pole_magnitude is None"):
+        face_newton(paper_problem, start, margin=MARGIN, active=("pole_magnitude",))
+    with pytest.raises(ValueError, match="active must be"):
+        face_newton(paper_problem, start, margin=MARGIN, active=("spectral_radius",))
+
+
+def test_moerder_calise_respects_the_pole_bound(paper_problem, start):
+    # 30 Moerder-Calise iterations from the start move the fastest pole out from r0 to r1 > r0; with the
+    # bound (r0 + r1) / 2 every accepted iterate keeps all poles inside it, and J still decreases.
+    def fastest(G):
+        return float(np.abs(np.linalg.eigvals(np.asarray(closed_loop(paper_problem, G)))).max())
+
+    G_free, _, _ = moerder_calise(paper_problem, start, margin=MARGIN, max_iterations=30)
+    r0, r1 = fastest(start), fastest(G_free)
+    assert r1 > 1.01 * r0
+    bound = 0.5 * (r0 + r1)
+    G, _, hist = moerder_calise(paper_problem, start, margin=MARGIN, max_pole_magnitude=bound, max_iterations=30)
+    assert fastest(G) <= bound
+    assert np.linalg.eigvals(np.asarray(closed_loop(paper_problem, G))).real.max() < -MARGIN
+    assert all(b < a for a, b in zip(hist, hist[1:]))
