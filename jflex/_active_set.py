@@ -52,8 +52,23 @@ from ._compensator import LTRProblem, _check_gain, closed_loop
 from ._ltr_derivatives import EigenFactor, derivatives, eigen_factor
 from ._trust_region import trust_region_step
 
-#: The constraints the phase can hold as equalities, in their fixed order.
-CONSTRAINTS = ("margin", "pole_magnitude")
+#: The constraints the phase can hold as equalities, in their fixed order: the margin on the rightmost
+#: eigenvalue, or on the rightmost pair as a cluster (`PAIR_CONSTRAINTS`), and the pole-magnitude bound.
+CONSTRAINTS = ("margin", "pair_sum", "pair_product", "pole_magnitude")
+
+#: The margin on the two rightmost eigenvalues lambda_1, lambda_2 as a cluster, s = lambda_1 + lambda_2 and
+#: p = lambda_1 lambda_2 (smooth in G where the two coalesce, unlike Re lambda_1): both lie at or left of
+#: -margin iff c_sum = s / 2 + margin <= 0 and c_product = -q(-margin) / margin^2 <= 0, with
+#: q(z) = z^2 - s z + p = (z - lambda_1)(z - lambda_2). (Complex pair: c_product < 0 whenever c_sum < 0 or the
+#: pair is not real; two real eigenvalues: the vertex and q at -margin.)
+PAIR_CONSTRAINTS = ("pair_sum", "pair_product")
+
+#: The constraints of `face_newton` unless told.
+DEFAULT_ACTIVE = ("margin", "pole_magnitude")
+
+#: Newton steps on the invariant-subspace equation of the rightmost pair (from the subspace at the point
+#: itself: exact first and second derivatives there, values converged to rounding nearby).
+PAIR_SUBSPACE_STEPS = 4
 
 #: Where the projection puts each active constraint: c_i = -1e-10 (1 / time for the margin,
 #: relative for the bound), inside the feasibility tests of `jflex.design_compensator` (1e-9 relative).
@@ -121,16 +136,85 @@ def _tracked(lam):
     return km, kf
 
 
+def _pair_basis(factor: EigenFactor):
+    """An orthogonal U whose first two columns span the invariant subspace of the two rightmost eigenvalues.
+
+    The range of the pair's spectral projector W[:, pair] W^-1[pair, :] (real for a conjugate pair or two
+    real eigenvalues). Near a coalescence the projector loses about log10(condition) digits to
+    cancellation; `pair_invariants` refines the subspace.
+    """
+    idx = jnp.argsort(-jnp.real(factor.lam))[:2]
+    P = jnp.real(factor.V[:, idx] @ factor.Vinv[idx, :])
+    U1 = jnp.linalg.svd(P)[0][:, :2]
+    return jnp.linalg.qr(U1, mode="complete")[0]
+
+
+def pair_invariants(A_c: Float[Array, "n n"], U: Float[Array, "n n"]) -> Float[Array, " 2"]:
+    """(s, p): trace and determinant of A_c on its invariant subspace near span U[:, :2].
+
+    In the basis U, T = U^T A_c U; the invariant subspace is span(U1 + U2 X) with X solving the Riccati
+    equation T21 + T22 X - X T11 - X T12 X = 0 (`PAIR_SUBSPACE_STEPS` Newton steps from X = 0), and
+    A_c acts on it as M = T11 + T12 X. Smooth in A_c (differentiable by JAX to any order) while the pair
+    stays apart from the other eigenvalues, whether or not its two eigenvalues coalesce.
+    """
+    T = U.T @ A_c @ U
+    T11, T12, T21, T22 = T[:2, :2], T[:2, 2:], T[2:, :2], T[2:, 2:]
+    k = T22.shape[0]
+    X = jnp.zeros((k, 2), T.dtype)
+    for _ in range(PAIR_SUBSPACE_STEPS):
+        F = T21 + T22 @ X - X @ T11 - X @ T12 @ X
+        op = jnp.kron(T22 - X @ T12, jnp.eye(2)) - jnp.kron(jnp.eye(k), (T11 + T12 @ X).T)
+        X = X + jnp.linalg.solve(op, -F.ravel()).reshape(k, 2)
+    M = T11 + T12 @ X
+    return jnp.stack([jnp.trace(M), jnp.linalg.det(M)])
+
+
+def _pair_scale(margin):
+    return margin * margin if margin > 0 else 1.0
+
+
+def _pair_values(problem, G, U, margin, names):
+    s, p = pair_invariants(closed_loop(problem, G), U)
+    c = {"pair_sum": s / 2 + margin, "pair_product": -(margin * margin + s * margin + p) / _pair_scale(margin)}
+    return jnp.stack([c[name] for name in names])
+
+
 def constraint_values(problem: LTRProblem, G, margin, bound, active: tuple[str, ...]) -> Float[Array, " k"]:
-    """c_i(G) of the names in ``active``, over all eigenvalues (``bound`` may be None if not active)."""
-    lam = jnp.linalg.eigvals(closed_loop(problem, G))
+    """c_i(G) of the names in ``active``, over all eigenvalues (``bound`` may be None if not active).
+
+    The pair constraints are those of the two rightmost eigenvalues (`PAIR_CONSTRAINTS`).
+    """
+    factor = eigen_factor(closed_loop(problem, G))
+    lam = factor.lam
+    pair = tuple(name for name in active if name in PAIR_CONSTRAINTS)
+    pair_c = dict(zip(pair, _pair_values(problem, G, _pair_basis(factor), margin, pair))) if pair else {}
     out = []
     for name in active:
         if name == "margin":
             out.append(jnp.max(jnp.real(lam)) + margin)
+        elif name in pair_c:
+            out.append(pair_c[name])
         else:
             out.append((jnp.max(jnp.abs(lam)) - bound) / bound)
     return jnp.stack(out)
+
+
+def _feasible(problem, G, margin, bound, active):
+    """Every constraint holds: the active ones (`constraint_values`), the margin and the bound on all eigenvalues.
+
+    With the pair constraints active the margin test of the two rightmost eigenvalues is theirs (near a
+    coalescence the computed eigenvalues of the pair carry errors of order sqrt(eps |A_c|)).
+    """
+    lam = jnp.linalg.eigvals(closed_loop(problem, G))
+    ok = jnp.all(constraint_values(problem, G, margin, bound, active) <= 0) & jnp.all(jnp.isfinite(G))
+    re = jnp.sort(jnp.real(lam))
+    if any(name in PAIR_CONSTRAINTS for name in active):
+        ok = ok & (re[-3] < -margin) & jnp.all(constraint_values(problem, G, margin, bound, PAIR_CONSTRAINTS) <= 0)
+    else:
+        ok = ok & (re[-1] < -margin)
+    if bound is not None:
+        ok = ok & (jnp.max(jnp.abs(lam)) <= bound)
+    return ok
 
 
 def face_constraints(
@@ -147,16 +231,32 @@ def face_constraints(
         second: also the Hessians (zeros otherwise).
 
     Returns:
-        `FaceConstraints` (c_m = Re lambda_m + margin, c_f = (|lambda_f| - bound) / bound).
+        `FaceConstraints` (c_m = Re lambda_m + margin, the pair's c_sum and c_product (`PAIR_CONSTRAINTS`,
+        derivatives by JAX through `pair_invariants`), c_f = (|lambda_f| - bound) / bound).
     """
     lam = factor.lam
     beta, gamma = _eigen_pieces(problem, factor)
     km, kf = _tracked(lam)
     s = G.ravel()
     k_all = s.shape[0]
+    pair = tuple(name for name in active if name in PAIR_CONSTRAINTS)
+    if pair:
+        U = jax.lax.stop_gradient(_pair_basis(factor))
+
+        def pair_c(G):
+            return _pair_values(problem, G, U, margin, pair)
+
+        pair_vals = pair_c(G)
+        pair_grads = jax.jacfwd(pair_c)(G).reshape(len(pair), -1)
+        pair_hess = jax.hessian(pair_c)(G).reshape(len(pair), k_all, k_all) if second else None
     values, grads, hessians = [], [], []
     for name in active:
-        if name == "margin":
+        if name in pair:
+            i = pair.index(name)
+            values.append(pair_vals[i])
+            grads.append(pair_grads[i])
+            hessians.append(None if pair_hess is None else pair_hess[i])
+        elif name == "margin":
             g, H = eigenvalue_derivatives(lam, beta, gamma, km)
             values.append(jnp.real(lam[km]) + margin)
             grads.append(jnp.real(g))
@@ -170,7 +270,7 @@ def face_constraints(
             grads.append(d1 / bound)
             hessians.append(d2 / bound)
     jac = jnp.stack([s * g for g in grads], axis=1)
-    if second:
+    if second and hessians:
         hess = jnp.stack([s[:, None] * H * s[None, :] for H in hessians])
     else:
         hess = jnp.zeros((len(active), k_all, k_all))
@@ -237,6 +337,9 @@ class _FaceState(eqx.Module):
     stalled: Array
 
 
+#: The face stationarity at which `face_newton` stops (a tenth of `jflex._optimise.KKT_TOLERANCE`).
+FACE_TOLERANCE = 1e-7
+
 #: The trust radius (relative coordinates) of the first step, and below which the region has collapsed.
 INITIAL_RADIUS = 1e-2
 MIN_RADIUS = 1e-13
@@ -260,11 +363,7 @@ def _face_newton_loop(problem, G0, margin, bound, max_iterations, tol, active: t
         y = trust_region_step(red.g, red.H, st.radius)
         predicted = -(red.g @ y + 0.5 * y @ red.H @ y)
         trial, _ = project_onto_face(problem, pt.G * (1.0 + (red.Z @ y).reshape(pt.G.shape)), margin, bound, active)
-        c_all = constraint_values(problem, trial, margin, bound, active)
-        lam = jnp.linalg.eigvals(closed_loop(problem, trial))
-        feasible = jnp.all(c_all <= 0) & (jnp.max(jnp.real(lam)) < -margin) & jnp.all(jnp.isfinite(trial))
-        if bound is not None:
-            feasible = feasible & (jnp.max(jnp.abs(lam)) <= bound)
+        feasible = _feasible(problem, trial, margin, bound, active)
         new = _face_point(problem, trial, margin, bound, active, skip_fallback=~feasible)
         ratio = jnp.where(predicted > 0, (pt.J - new.J) / predicted, -1.0)
         accept = feasible & jnp.isfinite(new.J) & (new.J > 0) & (ratio > 0.1)
@@ -315,7 +414,7 @@ def _eigenvalue_conditions(problem, G, active):
     factor = eigen_factor(closed_loop(problem, G))
     cond = jnp.linalg.norm(factor.V, axis=0) * jnp.linalg.norm(factor.Vinv, axis=1)
     km, kf = _tracked(factor.lam)
-    return {name: float(cond[km if name == "margin" else kf]) for name in active}
+    return {name: float(cond[kf if name == "pole_magnitude" else km]) for name in active}
 
 
 def face_newton(
@@ -324,9 +423,9 @@ def face_newton(
     *,
     margin: float = 0.01,
     max_pole_magnitude: float | None = None,
-    active: tuple[str, ...] = CONSTRAINTS,
+    active: tuple[str, ...] = DEFAULT_ACTIVE,
     max_iterations: int = ACTIVE_SET_MAX_ITERATIONS,
-    tol: float = 1e-7,
+    tol: float = FACE_TOLERANCE,
 ) -> FaceResult:
     """Trust-region Newton on the face where the ``active`` constraints hold with equality (module docstring).
 
@@ -336,7 +435,8 @@ def face_newton(
         margin: the stability margin (c_m = alpha(A_c) + margin).
         max_pole_magnitude: the bound of c_f = (max |lambda| - bound) / bound; required if
             "pole_magnitude" is active.
-        active: the constraints held as equalities, a non-empty subset of `CONSTRAINTS`.
+        active: the constraints held as equalities, a non-empty subset of `CONSTRAINTS` (the margin
+            either on the rightmost eigenvalue, "margin", or on the rightmost pair, `PAIR_CONSTRAINTS`).
         max_iterations: iteration limit (traced: a new limit does not recompile).
         tol: the face stationarity at which to stop (relative, as `jflex.kkt_residual`).
 
@@ -346,9 +446,16 @@ def face_newton(
     """
     t0 = time.perf_counter()
     G = _check_gain(problem, G)
+    if not active or not set(active) <= set(CONSTRAINTS) or ("margin" in active and set(active) & set(PAIR_CONSTRAINTS)):
+        raise ValueError(f"active must be a non-empty subset of {CONSTRAINTS} without both 'margin' and a pair "
+                         f"constraint, got {active!r}")
     active = tuple(name for name in CONSTRAINTS if name in active)
-    if not active or len(active) != len(set(active) & set(CONSTRAINTS)):
-        raise ValueError(f"active must be a non-empty subset of {CONSTRAINTS}, got {active!r}")
+    if set(active) & set(PAIR_CONSTRAINTS):
+        ev = np.linalg.eigvals(np.asarray(closed_loop(problem, G)))
+        l1, l2 = ev[np.argsort(-ev.real)[:2]]
+        if not ((l1.imag == 0 and l2.imag == 0) or l1 == np.conj(l2)):
+            raise ValueError(f"the pair constraints need the two rightmost eigenvalues to be a conjugate pair or "
+                             f"two real ones, got {l1:.6g} and {l2:.6g}")
     if "pole_magnitude" in active and max_pole_magnitude is None:
         raise ValueError("the pole_magnitude constraint is active but max_pole_magnitude is None")
     if not margin >= 0:

@@ -68,6 +68,7 @@ from ._linalg import solve_lyapunov, spectral_abscissa
 from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
 from ._trust_region import trust_region_step_eigh as _trust_region_step_eigh
 from ._active_set import CONSTRAINTS as FACE_CONSTRAINTS
+from ._active_set import FACE_TOLERANCE, PAIR_CONSTRAINTS
 from ._active_set import face_newton
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
@@ -971,15 +972,27 @@ def _resolve_active_set(active_set, method, formulation, max_pole_magnitude):
 
 
 #: Rounds of the active-set phase (each a face run with the active set updated after the last).
-ACTIVE_SET_ROUNDS = 3
+ACTIVE_SET_ROUNDS = 6
+
+#: The condition number of an eigenvalue above which it is taken to be about to coalesce with another.
+DEFECTIVE_CONDITION = 1e4
 
 
-def _defective_note(conditions):
-    worst = max(conditions, key=conditions.get)
-    if conditions[worst] < 1e4:
-        return ""
-    return (f"; the eigenvalue of the {worst} constraint has condition number {conditions[worst]:.1e}: "
-            "it is about to coalesce with another, where the constraint is not smooth")
+def _describe_round(r):
+    """One round of the active-set phase in words."""
+    text = f"face of {', '.join(r['active'])}: {r['iterations']} iterations, stationarity {r['stationarity']:.2e}"
+    negative = [name for name, nu in r["multipliers"].items() if nu < 0]
+    if r["stationarity"] <= FACE_TOLERANCE and negative:
+        return text + f" with a negative multiplier ({', '.join(negative)}: released)"
+    if r["stalled"]:
+        worst = max(r["eigenvalue_condition"], key=r["eigenvalue_condition"].get)
+        cond = r["eigenvalue_condition"][worst]
+        text += " (trust region collapsed"
+        if cond > DEFECTIVE_CONDITION:
+            text += (f"; the eigenvalue of the {worst} constraint has condition number {cond:.1e}: it is about to "
+                     "coalesce with another, where that constraint is not smooth")
+        text += ")"
+    return text
 
 
 def _active_set_phase(problem, G, margin, max_pole_magnitude):
@@ -1003,19 +1016,22 @@ def _active_set_phase(problem, G, margin, max_pole_magnitude):
         point = face.G
         if face.converged:
             break
-        # Drop the constraints whose multiplier is negative, add those that became active on the way.
-        near = [name for name, _, _ in _active_constraints(problem, point, margin, max_pole_magnitude, 1e-2)]
-        keep = [name for name in active if face.multipliers[name] >= 0]
-        new = tuple(name for name in FACE_CONSTRAINTS if name in keep or (name in near and name not in active))
+        # Drop the constraints whose multiplier is negative, add those that became active on the way; a margin
+        # eigenvalue about to coalesce with another (the face method stalls there) becomes the pair's cluster.
+        # (The pair's constraints are the margin's: a margin released from them is not added back.)
+        near = {name for name, _, _ in _active_constraints(problem, point, margin, max_pole_magnitude, 1e-2)}
+        if set(active) & set(PAIR_CONSTRAINTS):
+            near.discard("margin")
+        keep = {name for name in active if face.multipliers[name] >= 0} | (near - set(active))
+        if face.stalled and "margin" in active and face.eigenvalue_condition["margin"] > DEFECTIVE_CONDITION:
+            keep = (keep - {"margin"}) | set(PAIR_CONSTRAINTS)
+        new = tuple(name for name in FACE_CONSTRAINTS if name in keep)
         if not new or new == active:
             break
         active = new
     cost_after = float(ltr_cost(problem, point, check=False))
     kept = bool(np.isfinite(cost_after) and cost_after <= cost_before * (1 + 1e-12))
-    notes = ["active-set phase: " + "; then ".join(
-        f"face of {', '.join(r['active'])}: {r['iterations']} iterations, stationarity {r['stationarity']:.2e}"
-        + (" (trust region collapsed" + _defective_note(r["eigenvalue_condition"]) + ")" if r["stalled"] else "")
-        for r in rounds)
+    notes = ["active-set phase: " + "; then ".join(_describe_round(r) for r in rounds)
         + f"; J {cost_before:.8g} -> {cost_after:.8g}" + ("" if kept else ", not kept")]
     record = dict(rounds=rounds, cost_before=cost_before, cost_after=cost_after, kept=kept)
     return (point if kept else G), iterations, notes, record
@@ -1157,8 +1173,13 @@ def design_compensator(
             of their bound) as equalities and runs trust-region Newton on that
             face with the exact Hessian of the Lagrangian
             (`jflex._active_set.face_newton`, at most
-            `jflex._active_set.ACTIVE_SET_MAX_ITERATIONS` iterations; a constraint whose
-            multiplier ends negative is dropped and the phase run once more);
+            `jflex._active_set.ACTIVE_SET_MAX_ITERATIONS` iterations), in up
+            to `ACTIVE_SET_ROUNDS` rounds: after a round that did not converge,
+            a constraint whose multiplier ended negative is dropped, one that
+            became active is added, and a margin eigenvalue about to coalesce
+            with another (condition number above `DEFECTIVE_CONDITION`, where
+            the face method stalls) is replaced by the pair's cluster
+            constraints (`jflex._active_set.PAIR_CONSTRAINTS`); the result is
             kept if J is not higher. It reaches the KKT point that the
             interior point only approaches (paper problem (2, 2), bound 1000:
             relative KKT residual 9e-5 -> 1e-7 in about 3400 iterations, 2 s).

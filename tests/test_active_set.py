@@ -1,14 +1,17 @@
 """Tests of the active-set phase (jflex/_active_set.py): eigenvalue derivatives, projection, the bounded design."""
 
+import jax
 import numpy as np
 import pytest
 import scipy.linalg
 
 from jflex._active_set import (
     FACE_TARGET,
+    PAIR_CONSTRAINTS,
     constraint_values,
     face_constraints,
     face_newton,
+    pair_invariants,
     project_onto_face,
 )
 from jflex._compensator import closed_loop
@@ -34,6 +37,19 @@ def bounded_design(paper_problem, start):
     The interior point stops at the iteration limit (J 28.7); the active-set phase then runs.
     """
     return design_compensator(paper_problem, None, start, max_pole_magnitude=BOUND, max_iterations=150, max_inner=30)
+
+
+@pytest.fixture(scope="session")
+def bounded_design_13():
+    """The default bounded call for the paper's printed structure (1, 3) (multi-start, polish, active set).
+
+    Its active-set phase ends on the face of the rightmost pair's cluster constraints: the pair is about
+    to coalesce on the margin (README, fixed-order compensator).
+    """
+    from test_compensator import paper_problem_and_start
+
+    problem = paper_problem_and_start((1, 3))[0]
+    return problem, design_compensator(problem, max_pole_magnitude=BOUND)
 
 
 def _scipy_cost(problem, G):
@@ -77,6 +93,61 @@ def test_constraint_derivatives_match_central_differences(paper_problem, start):
         assert errors(1e-5, i)[0] <= 1e-7
     assert errors(1e-4, 0)[1] <= 1e-5
     assert errors(1e-3, 1)[1] <= 1e-3
+
+
+def _conjugate_pair_basis(A_c):
+    """U (orthogonal) whose first two columns span the real invariant subspace of the rightmost complex pair."""
+    ev, W = np.linalg.eig(A_c)
+    k = max((i for i in range(ev.size) if ev[i].imag > 0), key=lambda i: ev[i].real)
+    return np.linalg.qr(np.stack([W[:, k].real, W[:, k].imag], axis=1), mode="complete")[0], ev[k]
+
+
+def _numpy_pair_near(problem, G, target):
+    """(s, p) of numpy's complex eigenvalue nearest ``target`` and its conjugate."""
+    ev = np.linalg.eigvals(np.asarray(closed_loop(problem, G)))
+    lam = ev[np.argmin(np.abs(ev - target))]
+    return np.array([2 * lam.real, abs(lam) ** 2])
+
+
+def test_pair_invariants_are_sum_and_product_of_the_pair(paper_problem, start):
+    # An identity: trace and determinant of A_c on the invariant subspace of a conjugate pair are its sum
+    # and product (numpy's eigenvalues), to rounding; the subspace from a basis perturbed by 1e-3 (the
+    # Riccati iteration corrects it).
+    A_c = np.asarray(closed_loop(paper_problem, start))
+    U, lam = _conjugate_pair_basis(A_c)
+    U_off = np.linalg.qr(U + 1e-3 * np.random.default_rng(2).standard_normal(U.shape))[0]
+    for basis in (U, U_off):
+        np.testing.assert_allclose(np.asarray(pair_invariants(A_c, basis)), [2 * lam.real, abs(lam) ** 2],
+                                   rtol=1e-10)
+
+
+def test_pair_invariant_derivatives_match_central_differences(paper_problem, start):
+    # (s, p) differentiated by JAX through the Riccati iteration of the pair's subspace (the basis fixed
+    # at G), against central differences of numpy's eigenvalues of the pair along a random relative
+    # direction: truncation O(h^2), so the error falls by about 100 from h = 1e-3 to 1e-4; at h = 1e-4
+    # within 1e-6 (first) and 1e-4 (second).
+    G = np.asarray(start)
+    U, lam = _conjugate_pair_basis(np.asarray(closed_loop(paper_problem, G)))
+    E0 = np.random.default_rng(5).standard_normal(G.shape)
+
+    def sp(G):
+        return pair_invariants(closed_loop(paper_problem, G), U)
+
+    jac = np.asarray(jax.jacfwd(sp)(G)).reshape(2, -1)
+    hess = np.asarray(jax.hessian(sp)(G)).reshape(2, G.size, G.size)
+
+    def errors(h, i):
+        E = h * E0 * G
+        x = E.ravel()
+        plus, centre, minus = (_numpy_pair_near(paper_problem, G + t * E, lam) for t in (1, 0, -1))
+        d1, d2 = float(x @ jac[i]), float(x @ hess[i] @ x)
+        return (abs(d1 - (plus[i] - minus[i]) / 2) / abs(d1),
+                abs(d2 - (plus[i] - 2 * centre[i] + minus[i])) / abs(d2))
+
+    for i in range(2):
+        coarse, fine = errors(1e-3, i), errors(1e-4, i)
+        assert 30 < coarse[0] / fine[0] < 300
+        assert fine[0] <= 1e-6 and fine[1] <= 1e-4
 
 
 def test_projection_lands_on_the_face(paper_problem, bounded_design):
@@ -148,6 +219,11 @@ def test_active_set_resolution_and_errors(paper_problem, start):
         face_newton(paper_problem, start, margin=MARGIN, active=("pole_magnitude",))
     with pytest.raises(ValueError, match="active must be"):
         face_newton(paper_problem, start, margin=MARGIN, active=("spectral_radius",))
+    with pytest.raises(ValueError, match="active must be"):
+        face_newton(paper_problem, start, margin=MARGIN, active=("margin", "pair_sum"))
+    # At the start the rightmost eigenvalue is real and the next is one of a conjugate pair: no cluster.
+    with pytest.raises(ValueError, match="conjugate pair or two real"):
+        face_newton(paper_problem, start, margin=MARGIN, active=PAIR_CONSTRAINTS)
 
 
 def test_moerder_calise_respects_the_pole_bound(paper_problem, start):
@@ -164,3 +240,20 @@ def test_moerder_calise_respects_the_pole_bound(paper_problem, start):
     assert fastest(G) <= bound
     assert np.linalg.eigvals(np.asarray(closed_loop(paper_problem, G))).real.max() < -MARGIN
     assert all(b < a for a, b in zip(hist, hist[1:]))
+
+
+def test_bounded_design_13_reaches_a_kkt_point_on_the_pair_face(bounded_design_13):
+    # The printed structure (1, 3) with the bound: the margin's eigenvalue pair is about to coalesce at the
+    # end (the single-eigenvalue face stalls there); the phase's last round holds the pair's cluster
+    # constraints and the bound, with non-negative multipliers. The same independent checks as for (2, 2):
+    # kkt_residual (autodiff) <= 1e-6, feasibility by numpy, J by scipy, a Moerder-Calise fixed point.
+    problem, d = bounded_design_13
+    assert d.converged, d.message
+    last = d.history["active_set"]["rounds"][-1]
+    assert set(PAIR_CONSTRAINTS) <= set(last["active"]) and "pole_magnitude" in last["active"]
+    assert min(last["multipliers"].values()) >= 0 and last["stationarity"] <= 1e-7
+    assert kkt_residual(problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND)["kkt"] <= 1e-6
+    ev = np.linalg.eigvals(np.asarray(closed_loop(problem, d.G)))
+    assert ev.real.max() <= -MARGIN * (1 - 1e-9) and np.abs(ev).max() <= BOUND * (1 + 1e-9)
+    assert abs(_scipy_cost(problem, d.G) - d.cost) <= 1e-8 * d.cost
+    assert moerder_calise_fixed_point_test(problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND) < 1e-6
