@@ -353,9 +353,13 @@ class FastDesign(eqx.Module):
 #: to +15 1/s; stable only near q2 = 0). With rho = 1e-2 the loop linearised at rest
 #: is stable at every q2 in [-pi/2, 0] (abscissa -0.045 to -0.057 1/s), continuous and
 #: sampled at 1 ms (spectral radius 0.99995). Less loop-transfer recovery, more robustness.
-#: One start, one run (no multi-start, no polish): the design the simulations were checked with.
+#: One start, one run (no multi-start, no polish, no active-set phase): the design the simulations
+#: were checked with. The active-set phase would carry it onto its constraints (its KKT point on the
+#: margin and the bound), and that point is less robust along the manoeuvre: on the paper_mu arm the
+#: loops linearised at rest along the path have a spectral abscissa up to +0.135 1/s (sampled spectral
+#: radius 1.00013) at its start, where those of the interior end point stay at or below -0.047 1/s.
 SIMULATION_COMPENSATOR = dict(obs_indices=(1, 3), rho=1e-2, max_pole_magnitude=1000.0, rho_continuation=False,
-                              starts=1, polish=False)
+                              starts=1, polish=False, active_set=False)
 
 
 def fast_design(system: FastSubsystem, compensator: bool = True, source: str = "user", **compensator_options) -> FastDesign:
