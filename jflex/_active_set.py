@@ -30,6 +30,12 @@ relative to G (G' = G o (1 + x)):
   kept if every constraint holds (all eigenvalues, not only the tracked ones)
   and J falls by at least a tenth of the predicted decrease.
 
+Where the eigenvalue on the margin is about to coalesce with another (paper
+problem (1, 3): a conjugate pair at -0.01 with imaginary part 2e-6), Re lambda
+is not smooth and the method stalls; the margin is then held on the pair as a
+cluster (`PAIR_CONSTRAINTS`: the trace and determinant of A_c on the pair's
+invariant subspace, smooth through the coalescence).
+
 The phase stops where the face is stationary to the requested tolerance with
 multipliers nu >= 0 (a KKT point of the inequality problem), when the trust
 region collapses, or at the iteration limit. Whether the result is a KKT point
@@ -441,8 +447,9 @@ def face_newton(
         tol: the face stationarity at which to stop (relative, as `jflex.kkt_residual`).
 
     Returns:
-        A `FaceResult`. Compiled once per problem shape and active set; not vmap-compatible
-        as a whole (the dict of multipliers), its loop `_face_newton_loop` is.
+        A `FaceResult`. Compiled once per problem shape, active set, margin, bound and tol (the
+        last three static); not vmap-compatible as a whole (the dict of multipliers, host checks),
+        its loop `_face_newton_loop` is.
     """
     t0 = time.perf_counter()
     G = _check_gain(problem, G)

@@ -34,7 +34,9 @@ schedule and the multi-model design of `jflex._multimodel`).
 The default call (no G0) makes the runs of `DEFAULT_PORTFOLIO` from the
 default start and from `DEFAULT_STARTS` - 1 seeded perturbations of it
 (`perturbed_starts`), keeps the lowest J, and polishes it with a long run at
-the smallest barrier weights (`POLISH_OPTIONS`).
+the smallest barrier weights (`POLISH_OPTIONS`). With a pole-magnitude bound it then runs
+the active-set phase (`jflex._active_set`): Newton on the face of the active
+constraints, which reaches the KKT point the interior point only approaches.
 
 Other methods, on the same barrier function and mu schedule (optax L-BFGS with
 backtracking line search, optax Adam) or on J itself (Moerder-Calise fixed
@@ -68,8 +70,7 @@ from ._linalg import solve_lyapunov, spectral_abscissa
 from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
 from ._trust_region import trust_region_step_eigh as _trust_region_step_eigh
 from ._active_set import CONSTRAINTS as FACE_CONSTRAINTS
-from ._active_set import FACE_TOLERANCE, PAIR_CONSTRAINTS
-from ._active_set import face_newton
+from ._active_set import FACE_TOLERANCE, PAIR_CONSTRAINTS, face_newton
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -1181,8 +1182,10 @@ def design_compensator(
             the face method stalls) is replaced by the pair's cluster
             constraints (`jflex._active_set.PAIR_CONSTRAINTS`); the result is
             kept if J is not higher. It reaches the KKT point that the
-            interior point only approaches (paper problem (2, 2), bound 1000:
-            relative KKT residual 9e-5 -> 1e-7 in about 3400 iterations, 2 s).
+            interior point only approaches (paper problem, bound 1000: (2, 2)
+            relative KKT residual 9e-5 -> 1.1e-7 in 3395 iterations, 4.6 s
+            with compilation; (1, 3) 1.5e-2 -> 1.1e-7 in three rounds, the
+            last on the pair's constraints).
             Default (None): True when ``max_pole_magnitude`` is given. Without
             the bound it is off: on the paper problem the margin's face holds
             no minimiser in the valley found (J falls while the gains and the
