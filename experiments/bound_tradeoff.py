@@ -29,9 +29,29 @@ import numpy as np  # noqa: E402
 
 import jflex  # noqa: E402
 from jflex._design_report import CANONICAL, compensator_entry  # noqa: E402
+from jflex._optimise import DEFECTIVE_CONDITION  # noqa: E402
 from jflex._report import write_csv  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+def _how_it_ended(design, last):
+    """Why the phase's last round ended, in a few words."""
+    if design.converged:
+        return "KKT point"
+    if not last:
+        return "no active-set round"
+    if "error" in last:
+        return "no cluster: " + last["error"]
+    cond = last.get("eigenvalue_condition", {})
+    worst = max(cond, key=cond.get) if cond else None
+    if last["stalled"] and worst is not None and cond[worst] > DEFECTIVE_CONDITION:
+        return f"stalled: the {worst} eigenvalue about to coalesce (condition {cond[worst]:.0e})"
+    if last["stalled"]:
+        return "stalled"
+    if min(last["multipliers"].values()) < 0:
+        return "negative multiplier"
+    return "iteration limit"
 
 
 def trace_bounds(system, obs, bounds, margin):
@@ -54,13 +74,13 @@ def trace_bounds(system, obs, bounds, margin):
             damping=" ".join(f"{x:.3f}" for x in e.get("damping", [])), sigma_min=e.get("sigma_min", np.nan),
             sigma_min_frequency=e.get("sigma_min_frequency", np.nan),
             gm_low_db=e.get("gain_margin_db", [np.nan, np.nan])[0], gm_high_db=e.get("gain_margin_db", [np.nan] * 2)[1],
-            pm_deg=e.get("phase_margin_deg", np.nan), seconds=time.perf_counter() - t0,
+            pm_deg=e.get("phase_margin_deg", np.nan), end=_how_it_ended(d, last), seconds=time.perf_counter() - t0,
         ))
         r = rows[-1]
         print(f"{r['obs']}  R {R:8.0f}  J {r['J']:.8g}  KKT {r['kkt']:.2e}  {'converged' if r['converged'] else 'NOT converged'}"
               f"  faces {r['faces']}  nu margin {r['nu_margin']:.4g} bound {r['nu_bound']:.4g}  max|G| {r['max_abs_G']:.3e}"
               f"  damping {r['damping']}  sigma_min {r['sigma_min']:.3f} at {r['sigma_min_frequency']:.3g}"
-              f"  GM {r['gm_low_db']:.2f}/{r['gm_high_db']:+.2f} dB  PM {r['pm_deg']:.1f}  {r['seconds']:.1f} s", flush=True)
+              f"  GM {r['gm_low_db']:.2f}/{r['gm_high_db']:+.2f} dB  PM {r['pm_deg']:.1f}  {r['end']}  {r['seconds']:.1f} s", flush=True)
         G = d.G if np.isfinite(d.cost) else G
     return rows
 

@@ -59,8 +59,9 @@ from ._ltr_derivatives import EigenFactor, derivatives, eigen_factor
 from ._trust_region import trust_region_step
 
 #: The constraints the phase can hold as equalities, in their fixed order: the margin on the rightmost
-#: eigenvalue, or on the rightmost pair as a cluster (`PAIR_CONSTRAINTS`), and the pole-magnitude bound.
-CONSTRAINTS = ("margin", "pair_sum", "pair_product", "pole_magnitude")
+#: eigenvalue, or on the rightmost pair as a cluster (`PAIR_CONSTRAINTS`), and the pole-magnitude bound
+#: on the largest eigenvalue, or on the largest pair as a cluster (`FAST_PAIR_CONSTRAINTS`).
+CONSTRAINTS = ("margin", "pair_sum", "pair_product", "pole_magnitude", "fast_pair_product", "fast_pair_q")
 
 #: The margin on the two rightmost eigenvalues lambda_1, lambda_2 as a cluster, s = lambda_1 + lambda_2 and
 #: p = lambda_1 lambda_2 (smooth in G where the two coalesce, unlike Re lambda_1): both lie at or left of
@@ -68,6 +69,16 @@ CONSTRAINTS = ("margin", "pair_sum", "pair_product", "pole_magnitude")
 #: q(z) = z^2 - s z + p = (z - lambda_1)(z - lambda_2). (Complex pair: c_product < 0 whenever c_sum < 0 or the
 #: pair is not real; two real eigenvalues: the vertex and q at -margin.)
 PAIR_CONSTRAINTS = ("pair_sum", "pair_product")
+
+#: The bound on the two eigenvalues of largest magnitude as a cluster (s, p as above): by the Jury
+#: (Schur-Cohn) test of z^2 - s z + p, both lie in |z| <= bound iff c_fast_product = (p - bound^2) / bound^2
+#: <= 0 and c_fast_q = (bound |s| - bound^2 - p) / bound^2 <= 0 (the latter, with s < 0, is q(-bound) >= 0).
+#: Smooth where the pair coalesces into a double real pole on the bound (|s| is smooth: s ~ -2 bound).
+FAST_PAIR_CONSTRAINTS = ("fast_pair_product", "fast_pair_q")
+
+#: The constraints held on the rightmost eigenvalue(s) and on the largest one(s).
+MARGIN_CONSTRAINTS = ("margin",) + PAIR_CONSTRAINTS
+BOUND_CONSTRAINTS = ("pole_magnitude",) + FAST_PAIR_CONSTRAINTS
 
 #: The constraints of `face_newton` unless told.
 DEFAULT_ACTIVE = ("margin", "pole_magnitude")
@@ -142,14 +153,20 @@ def _tracked(lam):
     return km, kf
 
 
-def _pair_basis(factor: EigenFactor):
-    """An orthogonal U whose first two columns span the invariant subspace of the two rightmost eigenvalues.
+def _pair_order(lam, cluster):
+    """Eigenvalue indices, the cluster's pair first: by real part ("slow") or by magnitude ("fast")."""
+    return jnp.argsort(-jnp.real(lam) if cluster == "slow" else -jnp.abs(lam))
 
-    The range of the pair's spectral projector W[:, pair] W^-1[pair, :] (real for a conjugate pair or two
-    real eigenvalues). Near a coalescence the projector loses about log10(condition) digits to
-    cancellation; `pair_invariants` refines the subspace.
+
+def _pair_basis(factor: EigenFactor, cluster: str = "slow"):
+    """An orthogonal U whose first two columns span the invariant subspace of a pair of eigenvalues.
+
+    The pair: the two rightmost eigenvalues (``cluster="slow"``) or the two of largest magnitude
+    ("fast"). The range of the pair's spectral projector W[:, pair] W^-1[pair, :] (real for a conjugate
+    pair or two real eigenvalues). Near a coalescence the projector loses about log10(condition) digits
+    to cancellation; `pair_invariants` refines the subspace.
     """
-    idx = jnp.argsort(-jnp.real(factor.lam))[:2]
+    idx = _pair_order(factor.lam, cluster)[:2]
     P = jnp.real(factor.V[:, idx] @ factor.Vinv[idx, :])
     U1 = jnp.linalg.svd(P)[0][:, :2]
     return jnp.linalg.qr(U1, mode="complete")[0]
@@ -179,27 +196,55 @@ def _pair_scale(margin):
     return margin * margin if margin > 0 else 1.0
 
 
-def _pair_values(problem, G, U, margin, names):
+def margin_pair_constraints(s, p, margin):
+    """(c_sum, c_product) of `PAIR_CONSTRAINTS`: both roots of z^2 - s z + p have Re z <= -margin iff both <= 0."""
+    return s / 2 + margin, -(margin * margin + s * margin + p) / _pair_scale(margin)
+
+
+def bound_pair_constraints(s, p, bound):
+    """(c_fast_product, c_fast_q) of `FAST_PAIR_CONSTRAINTS`: both roots of z^2 - s z + p (real s, p) lie in
+    |z| <= bound iff both <= 0 (the Jury test)."""
+    b2 = bound * bound
+    return (p - b2) / b2, (bound * jnp.abs(s) - b2 - p) / b2
+
+
+def _cluster_values(problem, G, U, margin, bound, names):
+    """The cluster constraints ``names`` (all of one cluster, the pair spanning U[:, :2]) at G."""
     s, p = pair_invariants(closed_loop(problem, G), U)
-    c = {"pair_sum": s / 2 + margin, "pair_product": -(margin * margin + s * margin + p) / _pair_scale(margin)}
+    if names[0] in PAIR_CONSTRAINTS:
+        c = dict(zip(PAIR_CONSTRAINTS, margin_pair_constraints(s, p, margin)))
+    else:
+        c = dict(zip(FAST_PAIR_CONSTRAINTS, bound_pair_constraints(s, p, bound)))
     return jnp.stack([c[name] for name in names])
+
+
+def _clusters(active):
+    """((cluster, names in it), ...) of the cluster constraints in ``active``."""
+    out = []
+    for cluster, group in (("slow", PAIR_CONSTRAINTS), ("fast", FAST_PAIR_CONSTRAINTS)):
+        names = tuple(name for name in active if name in group)
+        if names:
+            out.append((cluster, names))
+    return out
 
 
 def constraint_values(problem: LTRProblem, G, margin, bound, active: tuple[str, ...]) -> Float[Array, " k"]:
     """c_i(G) of the names in ``active``, over all eigenvalues (``bound`` may be None if not active).
 
-    The pair constraints are those of the two rightmost eigenvalues (`PAIR_CONSTRAINTS`).
+    The cluster constraints are those of the two rightmost eigenvalues (`PAIR_CONSTRAINTS`) and of the
+    two largest (`FAST_PAIR_CONSTRAINTS`).
     """
     factor = eigen_factor(closed_loop(problem, G))
     lam = factor.lam
-    pair = tuple(name for name in active if name in PAIR_CONSTRAINTS)
-    pair_c = dict(zip(pair, _pair_values(problem, G, _pair_basis(factor), margin, pair))) if pair else {}
+    cluster_c = {}
+    for cluster, names in _clusters(active):
+        cluster_c.update(zip(names, _cluster_values(problem, G, _pair_basis(factor, cluster), margin, bound, names)))
     out = []
     for name in active:
         if name == "margin":
             out.append(jnp.max(jnp.real(lam)) + margin)
-        elif name in pair_c:
-            out.append(pair_c[name])
+        elif name in cluster_c:
+            out.append(cluster_c[name])
         else:
             out.append((jnp.max(jnp.abs(lam)) - bound) / bound)
     return jnp.stack(out)
@@ -208,18 +253,20 @@ def constraint_values(problem: LTRProblem, G, margin, bound, active: tuple[str, 
 def _feasible(problem, G, margin, bound, active):
     """Every constraint holds: the active ones (`constraint_values`), the margin and the bound on all eigenvalues.
 
-    With the pair constraints active the margin test of the two rightmost eigenvalues is theirs (near a
-    coalescence the computed eigenvalues of the pair carry errors of order sqrt(eps |A_c|)).
+    With a cluster's constraints active, the test of its two eigenvalues is theirs (near a coalescence the
+    computed eigenvalues of the pair carry errors of order sqrt(eps |A_c|)).
     """
     lam = jnp.linalg.eigvals(closed_loop(problem, G))
     ok = jnp.all(constraint_values(problem, G, margin, bound, active) <= 0) & jnp.all(jnp.isfinite(G))
-    re = jnp.sort(jnp.real(lam))
-    if any(name in PAIR_CONSTRAINTS for name in active):
+    re, rad = jnp.sort(jnp.real(lam)), jnp.sort(jnp.abs(lam))
+    if set(active) & set(PAIR_CONSTRAINTS):
         ok = ok & (re[-3] < -margin) & jnp.all(constraint_values(problem, G, margin, bound, PAIR_CONSTRAINTS) <= 0)
     else:
         ok = ok & (re[-1] < -margin)
-    if bound is not None:
-        ok = ok & (jnp.max(jnp.abs(lam)) <= bound)
+    if set(active) & set(FAST_PAIR_CONSTRAINTS):
+        ok = ok & (rad[-3] <= bound) & jnp.all(constraint_values(problem, G, margin, bound, FAST_PAIR_CONSTRAINTS) <= 0)
+    elif bound is not None:
+        ok = ok & (rad[-1] <= bound)
     return ok
 
 
@@ -237,31 +284,34 @@ def face_constraints(
         second: also the Hessians (zeros otherwise).
 
     Returns:
-        `FaceConstraints` (c_m = Re lambda_m + margin, the pair's c_sum and c_product (`PAIR_CONSTRAINTS`,
-        derivatives by JAX through `pair_invariants`), c_f = (|lambda_f| - bound) / bound).
+        `FaceConstraints` (c_m = Re lambda_m + margin, c_f = (|lambda_f| - bound) / bound, and the
+        clusters' constraints (`PAIR_CONSTRAINTS`, `FAST_PAIR_CONSTRAINTS`), differentiated by JAX
+        through `pair_invariants`).
     """
     lam = factor.lam
     beta, gamma = _eigen_pieces(problem, factor)
     km, kf = _tracked(lam)
     s = G.ravel()
     k_all = s.shape[0]
-    pair = tuple(name for name in active if name in PAIR_CONSTRAINTS)
-    if pair:
-        U = jax.lax.stop_gradient(_pair_basis(factor))
+    cluster_parts = {}
+    for cluster, names in _clusters(active):
+        U = jax.lax.stop_gradient(_pair_basis(factor, cluster))
 
-        def pair_c(G):
-            return _pair_values(problem, G, U, margin, pair)
+        def cluster_c(G, U=U, names=names):
+            return _cluster_values(problem, G, U, margin, bound, names)
 
-        pair_vals = pair_c(G)
-        pair_grads = jax.jacfwd(pair_c)(G).reshape(len(pair), -1)
-        pair_hess = jax.hessian(pair_c)(G).reshape(len(pair), k_all, k_all) if second else None
+        vals = cluster_c(G)
+        grads_c = jax.jacfwd(cluster_c)(G).reshape(len(names), -1)
+        hess_c = jax.hessian(cluster_c)(G).reshape(len(names), k_all, k_all) if second else None
+        for i, name in enumerate(names):
+            cluster_parts[name] = (vals[i], grads_c[i], None if hess_c is None else hess_c[i])
     values, grads, hessians = [], [], []
     for name in active:
-        if name in pair:
-            i = pair.index(name)
-            values.append(pair_vals[i])
-            grads.append(pair_grads[i])
-            hessians.append(None if pair_hess is None else pair_hess[i])
+        if name in cluster_parts:
+            value, grad, hess = cluster_parts[name]
+            values.append(value)
+            grads.append(grad)
+            hessians.append(hess)
         elif name == "margin":
             g, H = eigenvalue_derivatives(lam, beta, gamma, km)
             values.append(jnp.real(lam[km]) + margin)
@@ -420,7 +470,7 @@ def _eigenvalue_conditions(problem, G, active):
     factor = eigen_factor(closed_loop(problem, G))
     cond = jnp.linalg.norm(factor.V, axis=0) * jnp.linalg.norm(factor.Vinv, axis=1)
     km, kf = _tracked(factor.lam)
-    return {name: float(cond[kf if name == "pole_magnitude" else km]) for name in active}
+    return {name: float(cond[kf if name in BOUND_CONSTRAINTS else km]) for name in active}
 
 
 def face_newton(
@@ -442,7 +492,9 @@ def face_newton(
         max_pole_magnitude: the bound of c_f = (max |lambda| - bound) / bound; required if
             "pole_magnitude" is active.
         active: the constraints held as equalities, a non-empty subset of `CONSTRAINTS` (the margin
-            either on the rightmost eigenvalue, "margin", or on the rightmost pair, `PAIR_CONSTRAINTS`).
+            either on the rightmost eigenvalue, "margin", or on the rightmost pair, `PAIR_CONSTRAINTS`;
+            the bound on the largest eigenvalue, "pole_magnitude", or on the largest pair,
+            `FAST_PAIR_CONSTRAINTS`).
         max_iterations: iteration limit (traced: a new limit does not recompile).
         tol: the face stationarity at which to stop (relative, as `jflex.kkt_residual`).
 
@@ -453,18 +505,21 @@ def face_newton(
     """
     t0 = time.perf_counter()
     G = _check_gain(problem, G)
-    if not active or not set(active) <= set(CONSTRAINTS) or ("margin" in active and set(active) & set(PAIR_CONSTRAINTS)):
-        raise ValueError(f"active must be a non-empty subset of {CONSTRAINTS} without both 'margin' and a pair "
-                         f"constraint, got {active!r}")
+    mixed = ("margin" in active and set(active) & set(PAIR_CONSTRAINTS)) or (
+        "pole_magnitude" in active and set(active) & set(FAST_PAIR_CONSTRAINTS))
+    if not active or not set(active) <= set(CONSTRAINTS) or mixed:
+        raise ValueError(f"active must be a non-empty subset of {CONSTRAINTS}, without both 'margin' and a pair "
+                         f"constraint or both 'pole_magnitude' and a fast pair constraint, got {active!r}")
     active = tuple(name for name in CONSTRAINTS if name in active)
-    if set(active) & set(PAIR_CONSTRAINTS):
-        ev = np.linalg.eigvals(np.asarray(closed_loop(problem, G)))
-        l1, l2 = ev[np.argsort(-ev.real)[:2]]
+    ev = np.linalg.eigvals(np.asarray(closed_loop(problem, G)))
+    for cluster, _ in _clusters(active):
+        l1, l2 = ev[np.asarray(_pair_order(ev, cluster))[:2]]
         if not ((l1.imag == 0 and l2.imag == 0) or l1 == np.conj(l2)):
-            raise ValueError(f"the pair constraints need the two rightmost eigenvalues to be a conjugate pair or "
+            which = "rightmost" if cluster == "slow" else "largest"
+            raise ValueError(f"the pair constraints need the two {which} eigenvalues to be a conjugate pair or "
                              f"two real ones, got {l1:.6g} and {l2:.6g}")
-    if "pole_magnitude" in active and max_pole_magnitude is None:
-        raise ValueError("the pole_magnitude constraint is active but max_pole_magnitude is None")
+    if set(active) & set(BOUND_CONSTRAINTS) and max_pole_magnitude is None:
+        raise ValueError("a pole-magnitude constraint is active but max_pole_magnitude is None")
     if not margin >= 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
     bound = None if max_pole_magnitude is None else float(max_pole_magnitude)

@@ -70,7 +70,8 @@ from ._linalg import solve_lyapunov, spectral_abscissa
 from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
 from ._trust_region import trust_region_step_eigh as _trust_region_step_eigh
 from ._active_set import CONSTRAINTS as FACE_CONSTRAINTS
-from ._active_set import FACE_TOLERANCE, PAIR_CONSTRAINTS, face_newton
+from ._active_set import FACE_TOLERANCE, FAST_PAIR_CONSTRAINTS, PAIR_CONSTRAINTS, face_newton
+from ._active_set import _cluster_values, _pair_basis
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -548,7 +549,14 @@ def _stabilise_stage(problems, G, c, inner):
 
 
 def _active_constraints(problem, G, margin, max_pole_magnitude, rel_tol):
-    """Smooth spectral constraint functions c_i(G) <= 0 that are nearly active at G, with their values."""
+    """Smooth spectral constraint functions c_i(G) <= 0 that are nearly active at G, with their values.
+
+    The margin is c = alpha(A_c) + margin and the bound c = (max |lambda| - bound) / bound, unless the
+    eigenvalue that carries it is about to coalesce with another (condition number above
+    `DEFECTIVE_CONDITION`, where it is not differentiable) and forms a conjugate or real pair with it:
+    then the pair's cluster constraints of `jflex._active_set` (`PAIR_CONSTRAINTS`,
+    `FAST_PAIR_CONSTRAINTS`; each of the two counted if nearly active).
+    """
     B, C = problem.B_aug, problem.C_aug
 
     def eigs(G):
@@ -556,17 +564,40 @@ def _active_constraints(problem, G, margin, max_pole_magnitude, rel_tol):
         return jax.lax.linalg.eig(M, compute_left_eigenvectors=False, compute_right_eigenvectors=False,
                                   enable_eigvec_derivs=True)[0]
 
-    ev = np.asarray(eigs(G))
+    factor = eigen_factor(closed_loop(problem, G))
+    ev = np.asarray(factor.lam)
+    cond = np.asarray(jnp.linalg.norm(factor.V, axis=0) * jnp.linalg.norm(factor.Vinv, axis=1))
+
+    def cluster(kind, k, names, scale):
+        """The cluster's nearly active constraints, or None if the eigenvalue is simple enough or no pair."""
+        order = np.argsort(-ev.real if kind == "slow" else -np.abs(ev))
+        l1, l2 = ev[order[:2]]
+        if cond[k] <= DEFECTIVE_CONDITION or not ((l1.imag == 0 and l2.imag == 0) or l1 == np.conj(l2)):
+            return None
+        U = _pair_basis(factor, kind)
+        out = []
+        for name in names:
+            def fn(G, name=name):
+                return _cluster_values(problem, G, U, margin, max_pole_magnitude, (name,))[0]
+            value = float(fn(G))
+            if value > -rel_tol * scale:
+                out.append((name, fn, value))
+        return out
+
     fns = []
     alpha = float(np.max(ev.real))
     if alpha + margin > -rel_tol * max(margin, 1e-12):
-        fns.append(("margin", lambda G: jnp.max(jnp.real(eigs(G))) + margin, alpha + margin))
+        pair = cluster("slow", int(np.argmax(ev.real + 1e-12 * ev.imag)), PAIR_CONSTRAINTS, max(margin, 1e-12))
+        fns.extend(pair if pair is not None else
+                   [("margin", lambda G: jnp.max(jnp.real(eigs(G))) + margin, alpha + margin)])
     if max_pole_magnitude is not None:
         rad = float(np.max(np.abs(ev)))
         if rad - max_pole_magnitude > -rel_tol * max_pole_magnitude:
-            fns.append(("pole_magnitude",
-                        lambda G: (jnp.max(jnp.abs(eigs(G))) - max_pole_magnitude) / max_pole_magnitude,
-                        (rad - max_pole_magnitude) / max_pole_magnitude))
+            pair = cluster("fast", int(np.argmax(np.abs(ev) + 1e-12 * ev.imag)), FAST_PAIR_CONSTRAINTS, 1.0)
+            fns.extend(pair if pair is not None else
+                       [("pole_magnitude",
+                         lambda G: (jnp.max(jnp.abs(eigs(G))) - max_pole_magnitude) / max_pole_magnitude,
+                         (rad - max_pole_magnitude) / max_pole_magnitude)])
     return fns
 
 
@@ -981,13 +1012,18 @@ DEFECTIVE_CONDITION = 1e4
 
 def _describe_round(r):
     """One round of the active-set phase in words."""
+    if "error" in r:
+        return f"face of {', '.join(r['active'])} not run: {r['error']}"
     text = f"face of {', '.join(r['active'])}: {r['iterations']} iterations, stationarity {r['stationarity']:.2e}"
     negative = [name for name, nu in r["multipliers"].items() if nu < 0]
     if r["stationarity"] <= FACE_TOLERANCE and negative:
         return text + f" with a negative multiplier ({', '.join(negative)}: released)"
+    singles = {k: v for k, v in r["eigenvalue_condition"].items() if k in ("margin", "pole_magnitude")}
+    if r["stalled"] and not singles:
+        return text + " (trust region collapsed)"
     if r["stalled"]:
-        worst = max(r["eigenvalue_condition"], key=r["eigenvalue_condition"].get)
-        cond = r["eigenvalue_condition"][worst]
+        worst = max(singles, key=singles.get)
+        cond = singles[worst]
         text += " (trust region collapsed"
         if cond > DEFECTIVE_CONDITION:
             text += (f"; the eigenvalue of the {worst} constraint has condition number {cond:.1e}: it is about to "
@@ -1009,7 +1045,11 @@ def _active_set_phase(problem, G, margin, max_pole_magnitude):
     cost_before = float(ltr_cost(problem, G, check=False))
     rounds, point, iterations = [], G, 0
     for _ in range(ACTIVE_SET_ROUNDS):
-        face = face_newton(problem, point, margin=margin, max_pole_magnitude=max_pole_magnitude, active=active)
+        try:
+            face = face_newton(problem, point, margin=margin, max_pole_magnitude=max_pole_magnitude, active=active)
+        except ValueError as err:  # a pair that is no conjugate or real pair: no cluster to hold
+            rounds.append(dict(active=list(active), error=str(err)))
+            break
         iterations += face.iterations
         rounds.append(dict(active=list(active), cost=face.cost, stationarity=face.stationarity,
                            multipliers=face.multipliers, iterations=face.iterations, stalled=face.stalled,
@@ -1018,14 +1058,20 @@ def _active_set_phase(problem, G, margin, max_pole_magnitude):
         if face.converged:
             break
         # Drop the constraints whose multiplier is negative, add those that became active on the way; a margin
-        # eigenvalue about to coalesce with another (the face method stalls there) becomes the pair's cluster.
-        # (The pair's constraints are the margin's: a margin released from them is not added back.)
+        # or bound eigenvalue about to coalesce with another (the face method stalls there) becomes its pair's
+        # cluster.
+        # A constraint held on one eigenvalue this round keeps that form unless switched here, one held on its
+        # pair keeps that form.
         near = {name for name, _, _ in _active_constraints(problem, point, margin, max_pole_magnitude, 1e-2)}
-        if set(active) & set(PAIR_CONSTRAINTS):
-            near.discard("margin")
-        keep = {name for name in active if face.multipliers[name] >= 0} | (near - set(active))
-        if face.stalled and "margin" in active and face.eigenvalue_condition["margin"] > DEFECTIVE_CONDITION:
-            keep = (keep - {"margin"}) | set(PAIR_CONSTRAINTS)
+        keep = {name for name in active if face.multipliers[name] >= 0}
+        for single, cluster in (("margin", PAIR_CONSTRAINTS), ("pole_magnitude", FAST_PAIR_CONSTRAINTS)):
+            if single in active:
+                near -= set(cluster)  # switched below, if at all
+            if set(cluster) & set(active):
+                near.discard(single)
+            if face.stalled and single in active and face.eigenvalue_condition[single] > DEFECTIVE_CONDITION:
+                keep = (keep - {single}) | set(cluster)
+        keep |= near
         new = tuple(name for name in FACE_CONSTRAINTS if name in keep)
         if not new or new == active:
             break
@@ -1180,8 +1226,10 @@ def design_compensator(
             became active is added, and a margin eigenvalue about to coalesce
             with another (condition number above `DEFECTIVE_CONDITION`, where
             the face method stalls) is replaced by the pair's cluster
-            constraints (`jflex._active_set.PAIR_CONSTRAINTS`); the result is
-            kept if J is not higher. It reaches the KKT point that the
+            constraints (`jflex._active_set.PAIR_CONSTRAINTS`), and likewise a
+            bound eigenvalue by the largest pair's
+            (`jflex._active_set.FAST_PAIR_CONSTRAINTS`); the result is kept if
+            J is not higher. It reaches the KKT point that the
             interior point only approaches (paper problem, bound 1000: (2, 2)
             relative KKT residual 9e-5 -> 1.1e-7 in 3395 iterations, 4.6 s
             with compilation; (1, 3) 1.5e-2 -> 1.1e-7 in three rounds, the

@@ -8,6 +8,8 @@ import scipy.linalg
 from jflex._active_set import (
     FACE_TARGET,
     PAIR_CONSTRAINTS,
+    bound_pair_constraints,
+    margin_pair_constraints,
     constraint_values,
     face_constraints,
     face_newton,
@@ -119,6 +121,23 @@ def test_pair_invariants_are_sum_and_product_of_the_pair(paper_problem, start):
     for basis in (U, U_off):
         np.testing.assert_allclose(np.asarray(pair_invariants(A_c, basis)), [2 * lam.real, abs(lam) ** 2],
                                    rtol=1e-10)
+
+
+def test_pair_constraints_are_the_root_conditions(rng):
+    # The cluster constraints against their definition, on 20000 random real (s, p) (roots real or complex,
+    # inside and outside): both roots of z^2 - s z + p have Re <= -margin iff c_sum <= 0 and c_product <= 0;
+    # both lie in |z| <= R iff c_fast_product <= 0 and c_fast_q <= 0 (the Jury test). Roots by numpy.
+    margin, R = MARGIN, 10.0
+    s = rng.uniform(-30.0, 10.0, 20000)
+    p = rng.uniform(-50.0, 200.0, 20000)
+    roots = np.array([np.roots([1.0, -si, pi]) for si, pi in zip(s, p)])
+    c_sum, c_product = (np.asarray(c) for c in margin_pair_constraints(s, p, margin))
+    c_fp, c_fq = (np.asarray(c) for c in bound_pair_constraints(s, p, R))
+    in_margin = np.all(roots.real <= -margin, axis=1)
+    in_disc = np.all(np.abs(roots) <= R, axis=1)
+    assert 0.1 < in_margin.mean() < 0.9 and 0.1 < in_disc.mean() < 0.9  # both outcomes sampled
+    np.testing.assert_array_equal(in_margin, (c_sum <= 0) & (c_product <= 0))
+    np.testing.assert_array_equal(in_disc, (c_fp <= 0) & (c_fq <= 0))
 
 
 def test_pair_invariant_derivatives_match_central_differences(paper_problem, start):
