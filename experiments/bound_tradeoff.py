@@ -6,8 +6,9 @@ without bound. With every closed-loop pole within |lambda| <= R the minimiser
 exists, and `jflex.design_compensator` (its active-set phase) reaches a KKT
 point. This script traces that point as R grows, for both structures: the
 default bounded call at the first R, then each next R warm-started from the
-last point. It prints, per R, J, the KKT residual, the multipliers (a positive
-bound multiplier: J falls if the bound is relaxed), max |G| and the design's
+last point. It prints, per R, J, the KKT residual, the multipliers of the margin
+and of the bound (each summed over its constraints, one eigenvalue or a pair; a
+positive bound multiplier: J falls if the bound is relaxed), max |G| and the design's
 robustness (plant-mode damping, sigma_min, margins), and writes
 DIR/bound_tradeoff.csv and DIR/bound_tradeoff.png.
 
@@ -29,6 +30,7 @@ import numpy as np  # noqa: E402
 
 import jflex  # noqa: E402
 from jflex._design_report import CANONICAL, compensator_entry  # noqa: E402
+from jflex._active_set import ACTIVE_SET_MAX_ITERATIONS, BOUND_CONSTRAINTS, FACE_TOLERANCE  # noqa: E402
 from jflex._optimise import DEFECTIVE_CONDITION  # noqa: E402
 from jflex._report import write_csv  # noqa: E402
 
@@ -43,15 +45,18 @@ def _how_it_ended(design, last):
         return "no active-set round"
     if "error" in last:
         return "no cluster: " + last["error"]
-    cond = last.get("eigenvalue_condition", {})
+    # Only an eigenvalue-held constraint can be non-smooth; the pair clusters are smooth by construction.
+    cond = {k: v for k, v in last.get("eigenvalue_condition", {}).items() if k in ("margin", "pole_magnitude")}
     worst = max(cond, key=cond.get) if cond else None
     if last["stalled"] and worst is not None and cond[worst] > DEFECTIVE_CONDITION:
         return f"stalled: the {worst} eigenvalue about to coalesce (condition {cond[worst]:.0e})"
     if last["stalled"]:
         return "stalled"
-    if min(last["multipliers"].values()) < 0:
-        return "negative multiplier"
-    return "iteration limit"
+    if last["iterations"] >= ACTIVE_SET_MAX_ITERATIONS:
+        return "iteration limit"
+    if last["stationarity"] <= FACE_TOLERANCE and min(last["multipliers"].values()) < 0:
+        return "stationary with a negative multiplier"
+    return "rounds exhausted"
 
 
 def trace_bounds(system, obs, bounds, margin):
@@ -68,13 +73,15 @@ def trace_bounds(system, obs, bounds, margin):
         rows.append(dict(
             obs=f"({obs[0]},{obs[1]})", bound=R, J=d.cost, kkt=d.grad_norm, converged=d.converged,
             faces="+".join(last.get("active", [])),
-            nu_margin=sum(v for k, v in last.get("multipliers", {}).items() if k != "pole_magnitude"),
-            nu_bound=last.get("multipliers", {}).get("pole_magnitude", np.nan),
+            nu_margin=sum(v for k, v in last.get("multipliers", {}).items() if k not in BOUND_CONSTRAINTS),
+            nu_bound=sum(v for k, v in last.get("multipliers", {}).items() if k in BOUND_CONSTRAINTS),
             max_abs_G=float(np.abs(np.asarray(d.G)).max()), max_pole=d.max_pole,
             damping=" ".join(f"{x:.3f}" for x in e.get("damping", [])), sigma_min=e.get("sigma_min", np.nan),
             sigma_min_frequency=e.get("sigma_min_frequency", np.nan),
             gm_low_db=e.get("gain_margin_db", [np.nan, np.nan])[0], gm_high_db=e.get("gain_margin_db", [np.nan] * 2)[1],
-            pm_deg=e.get("phase_margin_deg", np.nan), end=_how_it_ended(d, last), seconds=time.perf_counter() - t0,
+            pm_deg=e.get("phase_margin_deg", np.nan), end=_how_it_ended(d, last),
+            phase_rounds=len(d.history.get("active_set", {}).get("rounds", [])),
+            last_round_iterations=last.get("iterations", 0), seconds=time.perf_counter() - t0,
         ))
         r = rows[-1]
         print(f"{r['obs']}  R {R:8.0f}  J {r['J']:.8g}  KKT {r['kkt']:.2e}  {'converged' if r['converged'] else 'NOT converged'}"

@@ -76,14 +76,13 @@ PAIR_CONSTRAINTS = ("pair_sum", "pair_product")
 #: Smooth where the pair coalesces into a double real pole on the bound (|s| is smooth: s ~ -2 bound).
 FAST_PAIR_CONSTRAINTS = ("fast_pair_product", "fast_pair_q")
 
-#: The constraints held on the rightmost eigenvalue(s) and on the largest one(s).
-MARGIN_CONSTRAINTS = ("margin",) + PAIR_CONSTRAINTS
+#: The constraints held on the largest eigenvalue(s): the bound, in either form.
 BOUND_CONSTRAINTS = ("pole_magnitude",) + FAST_PAIR_CONSTRAINTS
 
 #: The constraints of `face_newton` unless told.
 DEFAULT_ACTIVE = ("margin", "pole_magnitude")
 
-#: Newton steps on the invariant-subspace equation of the rightmost pair (from the subspace at the point
+#: Newton steps on the invariant-subspace equation of a pair (from the subspace at the point
 #: itself: exact first and second derivatives there, values converged to rounding nearby).
 PAIR_SUBSPACE_STEPS = 4
 

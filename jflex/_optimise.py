@@ -620,7 +620,11 @@ def kkt_residual(
     (relative to the bound): c = alpha(A_c) + margin (in 1 / time) and, if
     given, c = (max |lambda| - max_pole_magnitude) / max_pole_magnitude. Their
     gradients come from the eigenvalue derivative (a simple rightmost eigenvalue
-    or conjugate pair). The minimum is searched, not solved: for each support,
+    or conjugate pair); where that eigenvalue is about to coalesce with another
+    (condition number above `DEFECTIVE_CONDITION`, where it is not
+    differentiable), the constraint is replaced by its pair's two cluster
+    constraints (`jflex._active_set.PAIR_CONSTRAINTS`, `FAST_PAIR_CONSTRAINTS`),
+    each with its own multiplier. The minimum is searched, not solved: for each support,
     the least-squares multipliers of stationarity, scaled by t in (0, 1] on a
     grid of 1000 (the maximum is convex along that ray), and nu = 0; so the
     value is an upper bound of the stated minimum. An interior-point end point
@@ -1009,6 +1013,9 @@ ACTIVE_SET_ROUNDS = 6
 #: The condition number of an eigenvalue above which it is taken to be about to coalesce with another.
 DEFECTIVE_CONDITION = 1e4
 
+#: The face stationarity below which a constraint with a negative multiplier is released.
+RELEASE_STATIONARITY = 1e-4
+
 
 def _describe_round(r):
     """One round of the active-set phase in words."""
@@ -1063,7 +1070,10 @@ def _active_set_phase(problem, G, margin, max_pole_magnitude):
         # A constraint held on one eigenvalue this round keeps that form unless switched here, one held on its
         # pair keeps that form.
         near = {name for name, _, _ in _active_constraints(problem, point, margin, max_pole_magnitude, 1e-2)}
-        keep = {name for name in active if face.multipliers[name] >= 0}
+        # Least-squares multipliers away from stationarity swing in sign (paper problem (2, 2): -26 to +18
+        # during the descent); a constraint is released only where the face is nearly stationary.
+        released = face.stationarity <= RELEASE_STATIONARITY
+        keep = {name for name in active if face.multipliers[name] >= 0 or not released}
         for single, cluster in (("margin", PAIR_CONSTRAINTS), ("pole_magnitude", FAST_PAIR_CONSTRAINTS)):
             if single in active:
                 near -= set(cluster)  # switched below, if at all
@@ -1222,7 +1232,8 @@ def design_compensator(
             (`jflex._active_set.face_newton`, at most
             `jflex._active_set.ACTIVE_SET_MAX_ITERATIONS` iterations), in up
             to `ACTIVE_SET_ROUNDS` rounds: after a round that did not converge,
-            a constraint whose multiplier ended negative is dropped, one that
+            a constraint whose multiplier ended negative on a nearly stationary
+            face (`RELEASE_STATIONARITY`) is dropped, one that
             became active is added, and a margin eigenvalue about to coalesce
             with another (condition number above `DEFECTIVE_CONDITION`, where
             the face method stalls) is replaced by the pair's cluster
