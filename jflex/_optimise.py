@@ -1050,7 +1050,7 @@ def _active_set_phase(problem, G, margin, max_pole_magnitude):
     if not active:
         return G, 0, ["active-set phase: no constraint within 1e-2 of its bound, not run"], dict(rounds=[])
     cost_before = float(ltr_cost(problem, G, check=False))
-    rounds, point, iterations = [], G, 0
+    rounds, point, iterations, restarted = [], G, 0, False
     for _ in range(ACTIVE_SET_ROUNDS):
         try:
             face = face_newton(problem, point, margin=margin, max_pole_magnitude=max_pole_magnitude, active=active)
@@ -1083,8 +1083,16 @@ def _active_set_phase(problem, G, margin, max_pole_magnitude):
                 keep = (keep - {single}) | set(cluster)
         keep |= near
         new = tuple(name for name in FACE_CONSTRAINTS if name in keep)
-        if not new or new == active:
+        if not new:
             break
+        if new == active:
+            # A collapsed trust region on an unchanged face: restart it once from the end point (the collapse
+            # can come from a run of rejected steps that a fresh radius gets past), else stop.
+            if not face.stalled or restarted:
+                break
+            restarted = True
+        else:
+            restarted = False
         active = new
     cost_after = float(ltr_cost(problem, point, check=False))
     kept = bool(np.isfinite(cost_after) and cost_after <= cost_before * (1 + 1e-12))
@@ -1234,7 +1242,8 @@ def design_compensator(
             to `ACTIVE_SET_ROUNDS` rounds: after a round that did not converge,
             a constraint whose multiplier ended negative on a nearly stationary
             face (`RELEASE_STATIONARITY`) is dropped, one that
-            became active is added, and a margin eigenvalue about to coalesce
+            became active is added, a face whose trust region collapsed with
+            nothing to change is restarted once, and a margin eigenvalue about to coalesce
             with another (condition number above `DEFECTIVE_CONDITION`, where
             the face method stalls) is replaced by the pair's cluster
             constraints (`jflex._active_set.PAIR_CONSTRAINTS`), and likewise a
@@ -1243,7 +1252,7 @@ def design_compensator(
             J is not higher. It reaches the KKT point that the
             interior point only approaches (paper problem, bound 1000: (2, 2)
             relative KKT residual 9e-5 -> 1.1e-7 in 3395 iterations, 4.6 s
-            with compilation; (1, 3) 1.5e-2 -> 1.1e-7 in three rounds, the
+            with compilation; (1, 3) 1.5e-2 -> 5.8e-8 in three rounds, the
             last on the pair's constraints).
             Default (None): True when ``max_pole_magnitude`` is given. Without
             the bound it is off: on the paper problem the margin's face holds
