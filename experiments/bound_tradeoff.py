@@ -30,7 +30,12 @@ import numpy as np  # noqa: E402
 
 import jflex  # noqa: E402
 from jflex._design_report import CANONICAL, compensator_entry  # noqa: E402
-from jflex._active_set import ACTIVE_SET_MAX_ITERATIONS, BOUND_CONSTRAINTS, FACE_TOLERANCE  # noqa: E402
+from jflex._active_set import (  # noqa: E402
+    ACTIVE_SET_MAX_ITERATIONS,
+    BOUND_CONSTRAINTS,
+    FACE_TOLERANCE,
+    SINGLE_CONSTRAINTS,
+)
 from jflex._optimise import DEFECTIVE_CONDITION  # noqa: E402
 from jflex._report import write_csv  # noqa: E402
 
@@ -46,7 +51,7 @@ def _how_it_ended(design, last):
     if "error" in last:
         return "no cluster: " + last["error"]
     # Only an eigenvalue-held constraint can be non-smooth; the pair clusters are smooth by construction.
-    cond = {k: v for k, v in last.get("eigenvalue_condition", {}).items() if k in ("margin", "pole_magnitude")}
+    cond = {k: v for k, v in last.get("eigenvalue_condition", {}).items() if k in SINGLE_CONSTRAINTS}
     worst = max(cond, key=cond.get) if cond else None
     if last["stalled"] and worst is not None and cond[worst] > DEFECTIVE_CONDITION:
         return f"stalled: the {worst} eigenvalue about to coalesce (condition {cond[worst]:.0e})"

@@ -79,6 +79,11 @@ FAST_PAIR_CONSTRAINTS = ("fast_pair_product", "fast_pair_q")
 #: The constraints held on the largest eigenvalue(s): the bound, in either form.
 BOUND_CONSTRAINTS = ("pole_magnitude",) + FAST_PAIR_CONSTRAINTS
 
+#: Each constraint held on one eigenvalue, with the cluster form that replaces it where that eigenvalue
+#: is about to coalesce with another.
+CLUSTER_FORMS = (("margin", PAIR_CONSTRAINTS), ("pole_magnitude", FAST_PAIR_CONSTRAINTS))
+SINGLE_CONSTRAINTS = tuple(single for single, _ in CLUSTER_FORMS)
+
 #: The constraints of `face_newton` unless told.
 DEFAULT_ACTIVE = ("margin", "pole_magnitude")
 
@@ -155,6 +160,21 @@ def _tracked(lam):
 def _pair_order(lam, cluster):
     """Eigenvalue indices, the cluster's pair first: by real part ("slow") or by magnitude ("fast")."""
     return jnp.argsort(-jnp.real(lam) if cluster == "slow" else -jnp.abs(lam))
+
+
+def eigenvalue_conditions(factor: EigenFactor) -> Float[Array, " n"]:
+    """Condition number |w_k| |v_k| / |v_k^H w_k| of every eigenvalue (large where two are about to coalesce)."""
+    return jnp.linalg.norm(factor.V, axis=0) * jnp.linalg.norm(factor.Vinv, axis=1)
+
+
+def is_closed_pair(lam, cluster: str) -> bool:
+    """Whether the cluster's two eigenvalues (`_pair_order`) are a conjugate pair or two real ones (concrete lam).
+
+    Only then is the pair's invariant subspace real and its cluster constraints defined.
+    """
+    lam = np.asarray(lam)
+    l1, l2 = lam[np.asarray(_pair_order(lam, cluster))[:2]]
+    return bool((l1.imag == 0 and l2.imag == 0) or l1 == np.conj(l2))
 
 
 def _pair_basis(factor: EigenFactor, cluster: str = "slow"):
@@ -256,14 +276,17 @@ def _feasible(problem, G, margin, bound, active):
     computed eigenvalues of the pair carry errors of order sqrt(eps |A_c|)).
     """
     lam = jnp.linalg.eigvals(closed_loop(problem, G))
-    ok = jnp.all(constraint_values(problem, G, margin, bound, active) <= 0) & jnp.all(jnp.isfinite(G))
+    # The active constraints and both constraints of each active cluster, in one evaluation.
+    held = set(active)
+    for _, cluster in CLUSTER_FORMS:
+        if held & set(cluster):
+            held |= set(cluster)
+    ok = jnp.all(constraint_values(problem, G, margin, bound, tuple(n for n in CONSTRAINTS if n in held)) <= 0)
+    ok = ok & jnp.all(jnp.isfinite(G))
     re, rad = jnp.sort(jnp.real(lam)), jnp.sort(jnp.abs(lam))
-    if set(active) & set(PAIR_CONSTRAINTS):
-        ok = ok & (re[-3] < -margin) & jnp.all(constraint_values(problem, G, margin, bound, PAIR_CONSTRAINTS) <= 0)
-    else:
-        ok = ok & (re[-1] < -margin)
-    if set(active) & set(FAST_PAIR_CONSTRAINTS):
-        ok = ok & (rad[-3] <= bound) & jnp.all(constraint_values(problem, G, margin, bound, FAST_PAIR_CONSTRAINTS) <= 0)
+    ok = ok & (re[-3 if held & set(PAIR_CONSTRAINTS) else -1] < -margin)
+    if held & set(FAST_PAIR_CONSTRAINTS):
+        ok = ok & (rad[-3] <= bound)
     elif bound is not None:
         ok = ok & (rad[-1] <= bound)
     return ok
@@ -467,7 +490,7 @@ class FaceResult(NamedTuple):
 
 def _eigenvalue_conditions(problem, G, active):
     factor = eigen_factor(closed_loop(problem, G))
-    cond = jnp.linalg.norm(factor.V, axis=0) * jnp.linalg.norm(factor.Vinv, axis=1)
+    cond = eigenvalue_conditions(factor)
     km, kf = _tracked(factor.lam)
     return {name: float(cond[kf if name in BOUND_CONSTRAINTS else km]) for name in active}
 
@@ -512,8 +535,8 @@ def face_newton(
     active = tuple(name for name in CONSTRAINTS if name in active)
     ev = np.linalg.eigvals(np.asarray(closed_loop(problem, G)))
     for cluster, _ in _clusters(active):
-        l1, l2 = ev[np.asarray(_pair_order(ev, cluster))[:2]]
-        if not ((l1.imag == 0 and l2.imag == 0) or l1 == np.conj(l2)):
+        if not is_closed_pair(ev, cluster):
+            l1, l2 = ev[np.asarray(_pair_order(ev, cluster))[:2]]
             which = "rightmost" if cluster == "slow" else "largest"
             raise ValueError(f"the pair constraints need the two {which} eigenvalues to be a conjugate pair or "
                              f"two real ones, got {l1:.6g} and {l2:.6g}")

@@ -69,9 +69,9 @@ from ._compensator import (
 from ._linalg import solve_lyapunov, spectral_abscissa
 from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
 from ._trust_region import trust_region_step_eigh as _trust_region_step_eigh
+from ._active_set import CLUSTER_FORMS, FACE_TOLERANCE, FAST_PAIR_CONSTRAINTS, PAIR_CONSTRAINTS, SINGLE_CONSTRAINTS
 from ._active_set import CONSTRAINTS as FACE_CONSTRAINTS
-from ._active_set import FACE_TOLERANCE, FAST_PAIR_CONSTRAINTS, PAIR_CONSTRAINTS, face_newton
-from ._active_set import _cluster_values, _pair_basis
+from ._active_set import _cluster_values, _pair_basis, _tracked, eigenvalue_conditions, face_newton, is_closed_pair
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -566,13 +566,12 @@ def _active_constraints(problem, G, margin, max_pole_magnitude, rel_tol):
 
     factor = eigen_factor(closed_loop(problem, G))
     ev = np.asarray(factor.lam)
-    cond = np.asarray(jnp.linalg.norm(factor.V, axis=0) * jnp.linalg.norm(factor.Vinv, axis=1))
+    cond = np.asarray(eigenvalue_conditions(factor))
+    k_margin, k_bound = (int(k) for k in _tracked(factor.lam))
 
     def cluster(kind, k, names, scale):
         """The cluster's nearly active constraints, or None if the eigenvalue is simple enough or no pair."""
-        order = np.argsort(-ev.real if kind == "slow" else -np.abs(ev))
-        l1, l2 = ev[order[:2]]
-        if cond[k] <= DEFECTIVE_CONDITION or not ((l1.imag == 0 and l2.imag == 0) or l1 == np.conj(l2)):
+        if cond[k] <= DEFECTIVE_CONDITION or not is_closed_pair(ev, kind):
             return None
         U = _pair_basis(factor, kind)
         out = []
@@ -587,13 +586,13 @@ def _active_constraints(problem, G, margin, max_pole_magnitude, rel_tol):
     fns = []
     alpha = float(np.max(ev.real))
     if alpha + margin > -rel_tol * max(margin, 1e-12):
-        pair = cluster("slow", int(np.argmax(ev.real + 1e-12 * ev.imag)), PAIR_CONSTRAINTS, max(margin, 1e-12))
+        pair = cluster("slow", k_margin, PAIR_CONSTRAINTS, max(margin, 1e-12))
         fns.extend(pair if pair is not None else
                    [("margin", lambda G: jnp.max(jnp.real(eigs(G))) + margin, alpha + margin)])
     if max_pole_magnitude is not None:
         rad = float(np.max(np.abs(ev)))
         if rad - max_pole_magnitude > -rel_tol * max_pole_magnitude:
-            pair = cluster("fast", int(np.argmax(np.abs(ev) + 1e-12 * ev.imag)), FAST_PAIR_CONSTRAINTS, 1.0)
+            pair = cluster("fast", k_bound, FAST_PAIR_CONSTRAINTS, 1.0)
             fns.extend(pair if pair is not None else
                        [("pole_magnitude",
                          lambda G: (jnp.max(jnp.abs(eigs(G))) - max_pole_magnitude) / max_pole_magnitude,
@@ -1025,7 +1024,7 @@ def _describe_round(r):
     negative = [name for name, nu in r["multipliers"].items() if nu < 0]
     if r["stationarity"] <= FACE_TOLERANCE and negative:
         return text + f" with a negative multiplier ({', '.join(negative)}: released)"
-    singles = {k: v for k, v in r["eigenvalue_condition"].items() if k in ("margin", "pole_magnitude")}
+    singles = {k: v for k, v in r["eigenvalue_condition"].items() if k in SINGLE_CONSTRAINTS}
     if r["stalled"] and not singles:
         return text + " (trust region collapsed)"
     if r["stalled"]:
@@ -1074,7 +1073,7 @@ def _active_set_phase(problem, G, margin, max_pole_magnitude):
         # during the descent); a constraint is released only where the face is nearly stationary.
         released = face.stationarity <= RELEASE_STATIONARITY
         keep = {name for name in active if face.multipliers[name] >= 0 or not released}
-        for single, cluster in (("margin", PAIR_CONSTRAINTS), ("pole_magnitude", FAST_PAIR_CONSTRAINTS)):
+        for single, cluster in CLUSTER_FORMS:
             if single in active:
                 near -= set(cluster)  # switched below, if at all
             if set(cluster) & set(active):

@@ -25,7 +25,7 @@ def paper_problem():
 
 
 @pytest.fixture(scope="session")
-def start(paper_problem):
+def start():
     """The stabilising start of `paper_problem`."""
     from test_compensator import paper_problem_and_start
 
