@@ -10,7 +10,7 @@ import argparse
 import json
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 from jflex._report import to_jsonable  # noqa: E402
 from jflex._sim_report import simulation_section  # noqa: E402
