@@ -3,7 +3,7 @@
 Each of the n q2 values gets its own LQR target K*(q2) and LTR problem (eq. 24-27)
 and is optimised from the same warm start (the stabilising start at q2 = 0):
 
-- jflex: `jflex._multimodel.gain_schedule` (interior-point trust-region Newton
+- jflex: `jflex.batch.gain_schedule` (interior-point trust-region Newton
   with the exact Hessian from JAX, sharded over the devices, ``lax.map`` inside
   a device), for a fixed budget of Newton iterations;
 - reference: per q2, the scipy reference of `bench_optimisers.scipy_reference`
@@ -34,10 +34,8 @@ from bench_optimisers import assess, scipy_reference
 from bench_sweep import time_best, write_tables
 
 import jflex
-from jflex._compensator import CompensatorStructure, ltr_problem
-from jflex._multimodel import gain_schedule
-from jflex._optimise import stabilising_start
-from jflex._sweep import CompensatorController
+from jflex.batch import CompensatorController, gain_schedule
+from jflex.design import CompensatorStructure, ltr_problem, stabilising_start
 
 BUDGET_LADDER = (1, 2, 3, 5, 10, 20, 30, 50, 75, *range(100, 201, 5), 250, 300, 500, 1000)
 

@@ -33,7 +33,7 @@ import scipy.linalg as sl  # noqa: E402
 
 import jflex  # noqa: E402,F401  (enables float64)
 from jflex import _linalg  # noqa: E402
-from jflex._report import write_csv  # noqa: E402
+from jflex.report import write_csv  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 SIZES = (8, 12, 16, 24)

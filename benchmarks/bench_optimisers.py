@@ -1,6 +1,6 @@
 """Compensator optimisers on the paper problem from the same 16 stabilising starts (issue 5, Speed).
 
-jflex methods (barrier-newton: the default call, which runs `jflex._optimise.DEFAULT_PORTFOLIO`
+jflex methods (barrier-newton: the default call, which runs `jflex.design.DEFAULT_PORTFOLIO`
 from 5 starts (the given start and 4 perturbations of it) and polishes the best end point; the
 portfolio from the one start; each of the portfolio's runs alone; optax L-BFGS; optax Adam;
 Moerder-Calise), each run start by start through `design_compensator`, against a
@@ -30,16 +30,18 @@ import scipy.linalg
 import scipy.optimize
 
 import jflex
-from jflex._compensator import closed_loop, ltr_cost, ltr_problem
-from jflex._lqr_design import full_state_design
-from jflex._optimise import (
+from jflex.design import (
+    closed_loop,
     design_compensator,
+    full_state_design,
     kkt_residual,
+    ltr_cost,
+    ltr_problem,
     moerder_calise_fixed_point_test,
     perturbed_starts,
     stabilising_start,
 )
-from jflex._report import write_csv
+from jflex.report import write_csv
 
 MARGIN = 0.01
 

@@ -20,10 +20,8 @@ import numpy as np
 from bench_sweep import write_tables
 
 import jflex
-from jflex._compensator import CompensatorStructure, ltr_problem
-from jflex._multimodel import gain_schedule
-from jflex._optimise import stabilising_start
-from jflex._sweep import CompensatorController, sweep
+from jflex.batch import CompensatorController, gain_schedule, sweep
+from jflex.design import CompensatorStructure, ltr_problem, stabilising_start
 
 
 def timed(fn, repeats):

@@ -37,10 +37,11 @@ import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
 
 import jflex  # noqa: E402
-from jflex._control import fast_design, paper_controllers  # noqa: E402
 from jflex import _dynamics as _dyn  # noqa: E402
-from jflex._report import write_csv  # noqa: E402
-from jflex._simulate import _vector_field, simulate  # noqa: E402
+from jflex.control import fast_design, paper_controllers  # noqa: E402
+from jflex.report import write_csv  # noqa: E402
+from jflex.sim import simulate  # noqa: E402
+from jflex.sim._simulate import _vector_field
 
 RTOL, ATOL = 1e-9, 1e-11
 DT = 1e-3

@@ -28,15 +28,20 @@ import numpy as np
 import scipy.optimize
 
 import jflex
-from jflex._compensator import CompensatorStructure, ltr_problem
-from jflex._robustness import _loop_state_space
-from jflex._sweep import DEFAULT_FREQUENCIES, CompensatorController, FullStateController, q2_grid_with_zero, sweep
+from jflex.batch import (
+    DEFAULT_FREQUENCIES,
+    CompensatorController,
+    FullStateController,
+    q2_grid_with_zero,
+    sweep,
+)
+from jflex.design import CompensatorStructure, loop_state_space, ltr_problem
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
 def reference_point(A, B, C, controller, omegas):
-    """One q2 with scipy / python-control / numpy (the same quantities as jflex._sweep)."""
+    """One q2 with scipy / python-control / numpy (the same quantities as jflex.batch)."""
     if isinstance(controller, FullStateController):
         K = np.asarray(controller.K)
         A_cl = A - B @ K
@@ -45,7 +50,7 @@ def reference_point(A, B, C, controller, omegas):
         G = np.asarray(controller.G)
         A_aug, B_aug, C_aug = (np.asarray(m) for m in controller.structure.augment(A, B, C))
         A_cl = A_aug - B_aug @ G @ C_aug
-        A_L, B_L, C_L = (np.asarray(m) for m in _loop_state_space(
+        A_L, B_L, C_L = (np.asarray(m) for m in loop_state_space(
             jflex.FastSubsystem(A, B, C), controller.structure.split(controller.G), controller.structure))
     ev, V = np.linalg.eig(A_cl)
     n = A.shape[0]
@@ -95,7 +100,7 @@ def main(argv=None):
     lqr0 = jflex.full_state_design(plant0)
     designs = {"full_state": FullStateController(lqr0.K)}
     if not args.no_compensator:
-        from jflex._optimise import stabilising_start
+        from jflex.design import stabilising_start
 
         problem = ltr_problem(plant0.A, plant0.B, plant0.C, lqr0.K, (1, 3), 1e-6)
         G, ok = stabilising_start(problem, target_abscissa=-0.05)

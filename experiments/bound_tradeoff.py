@@ -29,15 +29,17 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jflex  # noqa: E402
-from jflex._design_report import CANONICAL, compensator_entry  # noqa: E402
-from jflex._active_set import (  # noqa: E402
-    ACTIVE_SET_MAX_ITERATIONS,
-    BOUND_CONSTRAINTS,
+from jflex.design import (
+    DEFECTIVE_CONDITION,  # noqa: E402
     FACE_TOLERANCE,
     SINGLE_CONSTRAINTS,
 )
-from jflex._optimise import DEFECTIVE_CONDITION  # noqa: E402
-from jflex._report import write_csv  # noqa: E402
+from jflex.design._active_set import ACTIVE_SET_MAX_ITERATIONS, BOUND_CONSTRAINTS
+from jflex.report import (  # noqa: E402
+    CANONICAL,
+    compensator_entry,
+    write_csv,  # noqa: E402
+)
 
 jax.config.update("jax_enable_x64", True)
 

@@ -11,7 +11,7 @@ import json
 import os
 import sys
 
-from jflex._design_report import paper_fast_design_section, write_fig2
+from jflex.report import paper_fast_design_section, write_fig2
 
 
 def main():

@@ -21,9 +21,16 @@ import os
 import numpy as np
 
 import jflex
-from jflex._compensator import CompensatorStructure
-from jflex._multimodel import gain_schedule, multi_model_design, plot_gain_schedule
-from jflex._sweep import CompensatorController, nominal_designs, plot_sweep, q2_grid_with_zero, summarise_sweep, sweep
+from jflex.batch import (
+    CompensatorController,
+    gain_schedule,
+    multi_model_design,
+    nominal_designs,
+    q2_grid_with_zero,
+    sweep,
+)
+from jflex.design import CompensatorStructure
+from jflex.report import plot_gain_schedule, plot_sweep, summarise_sweep
 
 
 def main(argv=None):

@@ -30,8 +30,9 @@ from scipy.optimize import least_squares
 
 import jflex
 from jflex import paper
-from jflex._dynamics import ArmModel, _mass_matrix
-from jflex._modes import ClampedModes, _link_modes, quadrature
+from jflex.model import ArmModel, ClampedModes, quadrature
+from jflex.model._dynamics import _mass_matrix
+from jflex.model._modes import _link_modes
 
 P22 = np.asarray(paper.H22P)
 P21 = np.asarray(paper.H21P)

@@ -18,9 +18,10 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "benchmarks"))
 
-import jflex  # noqa: E402
 from bench_optimisers import assess, make_starts  # noqa: E402
-from jflex._report import write_csv  # noqa: E402
+
+import jflex  # noqa: E402
+from jflex.report import write_csv  # noqa: E402
 
 
 def main():

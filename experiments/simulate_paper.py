@@ -3,7 +3,7 @@
 Usage: python experiments/simulate_paper.py [--out results/simulation] [--quick]
 
 Writes the figures and simulation.json into the output folder and prints, per
-arm and controller, the report's numbers (see `jflex._sim_report`).
+arm and controller, the report's numbers (see `jflex.report`).
 """
 
 import argparse
@@ -12,8 +12,10 @@ import os
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
-from jflex._report import to_jsonable  # noqa: E402
-from jflex._sim_report import simulation_section  # noqa: E402
+from jflex.report import (
+    simulation_section,  # noqa: E402
+    to_jsonable,  # noqa: E402
+)
 
 
 def main():

@@ -11,8 +11,9 @@ import argparse
 import numpy as np
 
 import jflex
-from jflex._compensator import CompensatorStructure
-from jflex._sweep import CompensatorController, sweep_command
+from jflex.batch import CompensatorController
+from jflex.design import CompensatorStructure
+from jflex.report import sweep_command
 
 
 def main(argv=None):

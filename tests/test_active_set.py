@@ -5,27 +5,23 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from jflex._active_set import (
-    FACE_TARGET,
-    PAIR_CONSTRAINTS,
+from jflex.design import (
     bound_pair_constraints,
-    margin_pair_constraints,
+    closed_loop,
     constraint_values,
+    design_compensator,
+    eigen_factor,
     face_constraints,
     face_newton,
+    kkt_residual,
+    margin_pair_constraints,
+    moerder_calise,
+    moerder_calise_fixed_point_test,
     pair_invariants,
     project_onto_face,
 )
-from jflex._compensator import closed_loop
-from jflex._ltr_derivatives import eigen_factor
-from jflex._optimise import (
-    _resolve_active_set,
-    design_compensator,
-    kkt_residual,
-    moerder_calise,
-    moerder_calise_fixed_point_test,
-)
-
+from jflex.design._active_set import FACE_TARGET, PAIR_CONSTRAINTS
+from jflex.design._optimise import _resolve_active_set
 
 MARGIN = 0.01
 BOUND = 1000.0

@@ -1,4 +1,4 @@
-"""Sharded batch evaluation and resumable chunked runs (jflex._batch)."""
+"""Sharded batch evaluation and resumable chunked runs (jflex.batch)."""
 
 import os
 import subprocess
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jflex._batch import batch_map, batch_size_of, run_chunked
+from jflex.batch import batch_map, batch_size_of, run_chunked
 
 
 def _kernel(x, scale):
@@ -57,7 +57,7 @@ def test_sharded_over_two_cpu_devices_equals_unsharded():
         """
         import jax, numpy as np, jax.numpy as jnp
         import jflex
-        from jflex._batch import batch_map
+        from jflex.batch import batch_map
         assert len(jax.devices()) == 2, jax.devices()
         f = lambda q2: {"w": jnp.sort(jnp.linalg.eigvals(jflex.fast_subsystem(model, q2).A).imag)}
         model = jflex.arm_model(jflex.ArmParams())

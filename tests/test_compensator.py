@@ -9,17 +9,17 @@ import pytest
 import scipy.linalg
 
 import jflex
-from jflex._compensator import (
+from jflex.design import (
     CompensatorStructure,
     closed_loop,
     cost_check,
+    full_state_design,
     ltr_cost,
     ltr_gradient,
     ltr_problem,
     moerder_calise_gain,
+    stabilising_start,
 )
-from jflex._lqr_design import full_state_design
-from jflex._optimise import stabilising_start
 
 
 @functools.lru_cache(maxsize=None)
@@ -185,7 +185,7 @@ def test_three_gradients_agree(problem_and_gain):
 def test_moerder_calise_gain_solves_22c(problem_and_gain):
     # For S, L frozen at G, the Moerder-Calise gain G' makes R G' C~ L C~^T - B~^T S L C~^T = 0 (eq. 22c).
     problem, G = problem_and_gain
-    from jflex._compensator import lyapunov_pair
+    from jflex.design import lyapunov_pair
 
     Gm = np.asarray(moerder_calise_gain(problem, G))
     S, L = (np.asarray(m) for m in lyapunov_pair(problem, G))

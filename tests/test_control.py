@@ -1,4 +1,4 @@
-"""The controllers (`jflex._control`) and the reference trajectory (`jflex._trajectory`).
+"""The controllers (`jflex.control`) and the reference trajectory (`jflex.control`).
 
 Independent references: numerical quadrature and finite differences of the
 trajectory, the model's public functions (mass_matrix, dynamics_terms,
@@ -15,15 +15,15 @@ import scipy.signal
 
 import jflex
 from jflex import _paper
-from jflex._control import (
+from jflex.control import (
     CompositeFullStateControl,
     CompositeOutputControl,
     FastDesign,
+    ReferenceTrajectory,
     SlowControl,
     paper_controllers,
+    reference_trajectory,
 )
-from jflex._trajectory import ReferenceTrajectory, reference_trajectory
-
 
 # --------------------------------------------------------------------------- trajectory
 

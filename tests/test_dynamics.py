@@ -1,4 +1,4 @@
-"""Arm dynamics (jflex._dynamics): inertia matrix, velocity terms, energy, rigid limit."""
+"""Arm dynamics (jflex.model): inertia matrix, velocity terms, energy, rigid limit."""
 
 import diffrax
 import jax

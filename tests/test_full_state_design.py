@@ -15,7 +15,7 @@ import scipy.linalg as sl
 
 import jflex
 from jflex import _paper
-from jflex._lqr_design import full_state_design
+from jflex.design import full_state_design
 
 GAIN_RTOL = 0.01
 

@@ -1,4 +1,4 @@
-"""Tests of jflex._linalg: Lyapunov, CARE/LQR, their implicit derivatives, helpers.
+"""Tests of jflex.linalg: Lyapunov, CARE/LQR, their implicit derivatives, helpers.
 
 Independent references: scipy.linalg (solve_continuous_lyapunov, solve_continuous_are),
 python-control (control.lyap, control.lqr), central finite differences, and identities.
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
-from jflex._linalg import (
+from jflex.linalg import (
     is_stable,
     lqr,
     modal_damping,

@@ -1,4 +1,4 @@
-"""Closed-form derivatives of the LTR cost and the log-trace barrier (jflex._ltr_derivatives).
+"""Closed-form derivatives of the LTR cost and the log-trace barrier (jflex.design).
 
 The reference for every number is ``jax.value_and_grad`` / ``jax.hessian`` through
 `jflex.solve_lyapunov` (implicit differentiation, tested against finite differences in
@@ -9,21 +9,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_compensator import paper_problem_and_start
 
-from jflex._compensator import ltr_cost
-import jflex._ltr_derivatives as ltr_derivatives
-from jflex._ltr_derivatives import (
-    _eig_condition,
-    _eig_solve_stacked,
-    _shifted,
+import jflex.design._ltr_derivatives as ltr_derivatives
+from jflex.design import (
+    Objective,
     cost_derivatives,
     derivatives,
     eigen_factor,
     log_trace_derivatives,
+    ltr_cost,
+    phi_model,
 )
-from jflex._optimise import _autodiff_model, _barrier, _Objective, _phi, _phi_model
-
-from test_compensator import paper_problem_and_start
+from jflex.design._ltr_derivatives import _eig_condition, _eig_solve_stacked, _shifted
+from jflex.design._optimise import _autodiff_model, _barrier, _phi
 
 MARGIN = 0.01
 
@@ -74,9 +73,9 @@ def test_phi_model_equals_autodiff_of_phi(problem_and_start, formulation, bounde
     # bounded: with the pole-magnitude barrier at 1.2 times the start's largest |pole|.
     problem, G = problem_and_start
     bound = 1.2 * _max_pole(problem, G) if bounded else None
-    obj = _Objective(problem, G)
+    obj = Objective(problem, G)
     mu = 1e-2 * float(ltr_cost(problem, G, check=False))
-    closed = jax.jit(_phi_model(obj, formulation, MARGIN, bound))
+    closed = jax.jit(phi_model(obj, formulation, MARGIN, bound))
     auto = jax.jit(_autodiff_model(lambda G, mu: _phi(obj, G, mu, formulation, MARGIN, bound)))
     for a, b in zip(closed(G, mu), auto(G, mu)):
         assert _rel(a, b) < 1e-10
@@ -84,7 +83,7 @@ def test_phi_model_equals_autodiff_of_phi(problem_and_start, formulation, bounde
     assert not np.isfinite(float(closed(-10.0 * G, mu)[0]))
     if bounded:
         # With the bound below the start's largest |pole|, the start itself is infeasible.
-        tight = jax.jit(_phi_model(obj, formulation, MARGIN, 0.9 * _max_pole(problem, G)))
+        tight = jax.jit(phi_model(obj, formulation, MARGIN, 0.9 * _max_pole(problem, G)))
         assert not np.isfinite(float(tight(G, mu)[0]))
 
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jflex._merson import Merson
+from jflex.sim import Merson
 
 
 def _field(t, y, args):

@@ -1,4 +1,4 @@
-"""Clamped-mass modes (jflex._modes): textbook roots, boundary conditions, orthogonality."""
+"""Clamped-mass modes (jflex.model): textbook roots, boundary conditions, orthogonality."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jflex
-from jflex._modes import characteristic_function, characteristic_roots, quadrature
+from jflex.model import characteristic_function, characteristic_roots, quadrature
 
 
 def test_cantilever_roots_without_tip_load():

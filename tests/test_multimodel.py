@@ -1,18 +1,30 @@
-"""Gain-scheduled (batched) and multi-model compensator design (jflex._multimodel)."""
+"""Gain-scheduled (batched) and multi-model compensator design (jflex.batch)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from test_sweep import stabilising_compensator  # the same cached start as tests/test_sweep.py
+from test_sweep import (
+    stabilising_compensator,  # the same cached start as tests/test_sweep.py
+)
 
 import jflex
-from jflex._compensator import CompensatorStructure, ltr_problem
-from jflex._compensator import ltr_cost
-from jflex._multimodel import BATCH_DEFAULTS, _multi_model, gain_schedule, multi_model_design
-from jflex._optimise import _autodiff_model, _Objective, _phi, design_compensator
-from jflex._sweep import CompensatorController
+from jflex.batch import (
+    BATCH_DEFAULTS,
+    CompensatorController,
+    gain_schedule,
+    multi_model_design,
+)
+from jflex.batch._multimodel import _multi_model
+from jflex.design import (
+    CompensatorStructure,
+    Objective,
+    design_compensator,
+    ltr_cost,
+    ltr_problem,
+)
+from jflex.design._optimise import _autodiff_model, _phi
 
 # q2 = 180 deg: the start (stable at q2 = 0) is unstable there, so that element must be flagged, not optimised.
 SCHEDULE_Q2 = np.deg2rad([0.0, 20.0, 180.0])
@@ -80,7 +92,7 @@ def test_multi_model_costs_and_check(multi, paper_mu_params, start):
         plant = jflex.fast_subsystem(paper_mu_params, float(q))
         K = jflex.full_state_design(plant).K
         pr = ltr_problem(plant.A, plant.B, plant.C, K, (1, 3), 1e-6)
-        start_costs.append(float(jflex._compensator.ltr_cost(pr, start.G, check=False)))
+        start_costs.append(float(jflex.ltr_cost(pr, start.G, check=False)))
     assert multi.objective < sum(start_costs)
     assert not multi.converged  # 4 iterations
     # The claim about the fine grid is the fine grid's verdict.
@@ -96,7 +108,7 @@ def test_multi_model_derivatives_are_those_of_the_aggregate(paper_mu_params, sta
     for q in (0.0, np.deg2rad(20.0)):
         plant = jflex.fast_subsystem(paper_mu_params, float(q))
         pr = ltr_problem(plant.A, plant.B, plant.C, jflex.full_state_design(plant).K, (1, 3), 1e-6)
-        objs.append(_Objective(pr, start.G))
+        objs.append(Objective(pr, start.G))
     costs = [float(ltr_cost(o.problem, start.G, check=False)) for o in objs]
     mu, T = 1e-2 * max(costs), 0.5 * abs(costs[0] - costs[1])  # both softmax weights well inside (0, 1)
 

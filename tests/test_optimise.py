@@ -5,17 +5,18 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from jflex._compensator import closed_loop, ltr_cost, ltr_gradient
-from jflex._optimise import (
-    _barrier_newton_host,
-    _barrier_newton_run,
-    _Objective,
-    _phi_model,
+from jflex.design import (
+    Objective,
+    barrier_newton_run,
+    closed_loop,
     design_compensator,
     kkt_residual,
+    ltr_cost,
+    ltr_gradient,
     moerder_calise,
+    phi_model,
 )
-
+from jflex.design._optimise import _barrier_newton_host
 
 MARGIN = 0.01
 
@@ -27,8 +28,8 @@ def default_design(paper_problem, start):
 
 
 def _kron_phi_model(*args):
-    """`_phi_model` with the Kronecker solver (evaluated whole, in the first phase)."""
-    return _phi_model(*args, solver="kron")
+    """`phi_model` with the Kronecker solver (evaluated whole, in the first phase)."""
+    return phi_model(*args, solver="kron")
 
 
 def _abscissa(problem, G):
@@ -130,7 +131,7 @@ def test_lbfgs_short_run_is_feasible(paper_problem, start):
 
 @pytest.fixture(scope="session")
 def rho1_problem(paper_problem):
-    from jflex._compensator import ltr_problem
+    from jflex.design import ltr_problem
 
     p = paper_problem
     return ltr_problem(p.A, p.B, p.C, p.K_full, p.structure.obs_indices, 1.0)
@@ -147,7 +148,7 @@ def test_rho1_design_reaches_kkt_and_is_a_moerder_calise_fixed_point(rho1_proble
     # iteration (one step moves J by < 1e-6 relative), and Moerder-Calise from the same start must
     # end at the same minimum (it stops when the margin blocks its step: within 1e-4 relative, and
     # not below the default's J).
-    from jflex._optimise import moerder_calise_fixed_point_test
+    from jflex.design import moerder_calise_fixed_point_test
 
     d = rho1_design
     assert d.converged, d.message
@@ -160,7 +161,7 @@ def test_rho1_design_reaches_kkt_and_is_a_moerder_calise_fixed_point(rho1_proble
 
 
 def test_rho_continuation_schedule_and_errors(paper_problem):
-    from jflex._optimise import _continuation_rhos, _resolve_rho_continuation
+    from jflex.design._optimise import _continuation_rhos, _resolve_rho_continuation
 
     # Decades from 1 down to (excluding) the problem's rho = 1e-6, for True and for "portfolio".
     decades = (1.0, 0.1, 0.01, 1e-3, 1e-4, 1e-5)
@@ -184,7 +185,7 @@ def test_rho_continuation_schedule_and_errors(paper_problem):
 def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
     # "portfolio" (the default without G0) runs the DEFAULT_PORTFOLIO from the same start and keeps
     # the lowest J; each run is checked against its own single-run call (same start, budget, mu0).
-    from jflex._optimise import DEFAULT_PORTFOLIO
+    from jflex.design import DEFAULT_PORTFOLIO
 
     budget = dict(max_iterations=40, max_inner=20)
     best = design_compensator(paper_problem, None, start, rho_continuation="portfolio", **budget)
@@ -198,7 +199,7 @@ def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
     assert best.iterations == sum(r.iterations for r in alone)
     assert f"best of {len(DEFAULT_PORTFOLIO)} runs" in best.message
     # A mu0 given by the caller replaces the portfolio's: the runs at two mu0 become one each.
-    from jflex._optimise import _portfolio_runs
+    from jflex.design._optimise import _portfolio_runs
 
     assert len(_portfolio_runs("portfolio", (1.0,), dict(mu0=1e-3))) == 2
 
@@ -206,7 +207,7 @@ def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
 def test_multistart_keeps_the_lowest_cost_over_perturbed_starts(paper_problem, start):
     # starts=3: the start and two seeded log-normal perturbations, each re-stabilised; the design is the
     # lowest of the single-start calls from those points (same budget), iterations summed.
-    from jflex._optimise import perturbed_starts
+    from jflex.design import perturbed_starts
 
     points = perturbed_starts(paper_problem, start, 3)
     assert points.shape == (3, 4, 6)
@@ -230,7 +231,7 @@ def test_multistart_keeps_the_lowest_cost_over_perturbed_starts(paper_problem, s
 def test_polish_continues_from_the_best_point(paper_problem, start):
     # polish=True: one more barrier-Newton run at the small barrier weights from the end point; it is
     # kept only if J did not rise, and its iterations are counted.
-    from jflex._optimise import POLISH_OPTIONS
+    from jflex.design import POLISH_OPTIONS
 
     budget = dict(max_iterations=30, max_inner=15)
     plain = design_compensator(paper_problem, None, start, rho_continuation=False, **budget)
@@ -249,7 +250,8 @@ def test_polish_continues_from_the_best_point(paper_problem, start):
 
 def test_default_call_resolution():
     # Without G0 the default call is multi-start (DEFAULT_STARTS) and polished; with G0, one start, no polish.
-    from jflex._optimise import DEFAULT_STARTS, _resolve_polish, _resolve_starts
+    from jflex.design import DEFAULT_STARTS
+    from jflex.design._optimise import _resolve_polish, _resolve_starts
 
     assert _resolve_starts(None, "barrier-newton", False) == DEFAULT_STARTS == 5
     assert _resolve_starts(None, "barrier-newton", True) == 1 and _resolve_starts(3, "barrier-newton", True) == 3
@@ -281,7 +283,7 @@ def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_prob
 def test_design_result_defines_its_controller(paper_problem, default_design):
     # `jflex sweep` passes the CompensatorDesign itself to `sweep`: the result must carry its
     # structure, and the controller built from it must have exactly the design's gain.
-    from jflex._sweep import CompensatorController, as_controller
+    from jflex.batch import CompensatorController, as_controller
 
     c = as_controller(default_design)
     assert isinstance(c, CompensatorController)
@@ -290,8 +292,7 @@ def test_design_result_defines_its_controller(paper_problem, default_design):
 
 
 def test_stabilising_start_for_several_problems_rejects_mixed_structures(paper_problem):
-    from jflex._compensator import ltr_problem
-    from jflex._optimise import stabilising_start
+    from jflex.design import ltr_problem, stabilising_start
 
     other = ltr_problem(paper_problem.A, paper_problem.B, paper_problem.C, paper_problem.K_full, (1, 3), 1e-6)
     with pytest.raises(ValueError, match="same structure"):
@@ -309,12 +310,12 @@ def test_chunked_host_loop_equals_while_loop(paper_problem, start):
     # 10 iterations) and 75 iterations amplify it to 1e-11..1e-8, which is not the loop logic under test.
     import jax.numpy as jnp
 
-    obj = _Objective(paper_problem, start)
+    obj = Objective(paper_problem, start)
     mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
     opts = dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=10, max_stages=200)
     host = _barrier_newton_host(_kron_phi_model, (obj, "margin", MARGIN, None), start, mu0,
                                 tuple(sorted(opts.items())) + (("max_iterations", jnp.asarray(75)),))
-    loop = jax.jit(lambda G0, mu0: _barrier_newton_run(_kron_phi_model(obj, "margin", MARGIN, None), G0, mu0,
+    loop = jax.jit(lambda G0, mu0: barrier_newton_run(_kron_phi_model(obj, "margin", MARGIN, None), G0, mu0,
                                                        max_iterations=75, **opts))(start, mu0)
     assert int(host.iterations) == int(loop.iterations) == 75
     assert int(host.stage) == int(loop.stage) >= 7
@@ -332,13 +333,13 @@ def test_two_phase_model_equals_eager_model(paper_problem, start):
     # iterates at order one).
     import jax.numpy as jnp
 
-    obj = _Objective(paper_problem, start)
+    obj = Objective(paper_problem, start)
     mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
     opts = tuple(sorted(dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=12,
                              max_stages=200).items())) + (("max_iterations", jnp.asarray(30)),)
 
     iterates = []
-    split = _barrier_newton_host(_phi_model, (obj, "margin", MARGIN, None), start, mu0, opts,
+    split = _barrier_newton_host(phi_model, (obj, "margin", MARGIN, None), start, mu0, opts,
                                  lambda began, Gs, ran: iterates.extend(np.asarray(Gs)[np.asarray(ran)]))
     kron = _barrier_newton_host(_kron_phi_model, (obj, "margin", MARGIN, None), start, mu0, opts)
     rejected = sum(np.array_equal(a, b) for a, b in zip([np.asarray(start)] + iterates, iterates))

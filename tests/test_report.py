@@ -1,10 +1,10 @@
-"""Tests of jflex._report's file writers."""
+"""Tests of jflex.report's file writers."""
 
 import csv
 
 import pytest
 
-from jflex._report import write_csv
+from jflex.report import write_csv
 
 
 def test_write_csv_round_trip(tmp_path):

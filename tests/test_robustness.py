@@ -5,17 +5,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_compensator import paper_problem_and_start
 
 import jflex
-from jflex._compensator import closed_loop
-from jflex._lqr_design import full_state_design
-from jflex._robustness import (
+from jflex.design import (
+    closed_loop,
     closed_loop_plant_modes,
+    full_state_design,
     margins_from_sigma,
     min_sigma_over_frequency,
     return_difference_sigma,
 )
-from test_compensator import paper_problem_and_start
 
 
 @pytest.fixture(scope="session")

@@ -22,12 +22,16 @@ import numpy as np
 import pytest
 
 import jflex
-from jflex._control import FastDesign, SlowControl, paper_controllers
-from jflex._lqr_design import full_state_design
-from jflex._simulate import linearised_loop, simulate, simulation_metrics
-from jflex._trajectory import ReferenceTrajectory
+from jflex.control import (
+    FastDesign,
+    ReferenceTrajectory,
+    SlowControl,
+    paper_controllers,
+)
+from jflex.design import full_state_design
+from jflex.sim import linearised_loop, simulate, simulation_metrics
 
-# The fixed-order compensator the simulations use (`jflex._control.SIMULATION_COMPENSATOR`:
+# The fixed-order compensator the simulations use (`jflex.control.SIMULATION_COMPENSATOR`:
 # obs_indices (1, 3), rho = 1e-2, margin 0.01, every pole within |lambda| <= 1000 in tau)
 # as `jflex.design_compensator` returned it (iteration budget 400 / 40) for the model's
 # fast subsystem at q2 = 0 (the same for both arms in the tau scale). It is an *input* of
@@ -124,7 +128,7 @@ def test_output_feedback_loop_stable_along_the_manoeuvre(paper_mu_model, control
     """The composite output-feedback loop linearised at rest at q2 = -pi/2, -pi/4, 0 (the manoeuvre's
     span) is stable in continuous time (spectral abscissa < 0) and sampled at 1 ms (radius < 1): the
     reason for rho = 1e-2 (`SIMULATION_COMPENSATOR`)."""
-    from jflex._sim_report import path_stability
+    from jflex.report import path_stability
 
     check = path_stability(paper_mu_model, controllers["composite_output"], n_points=3)
     assert check["max_spectral_abscissa"] < 0, check

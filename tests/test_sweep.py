@@ -1,4 +1,4 @@
-"""Robustness sweeps over q2 and over several parameters (jflex._sweep)."""
+"""Robustness sweeps over q2 and over several parameters (jflex.batch)."""
 
 import functools
 import os
@@ -13,23 +13,30 @@ import numpy as np
 import pytest
 
 import jflex
-from jflex._compensator import CompensatorStructure, ltr_problem
-from jflex._robustness import closed_loop_plant_modes, min_sigma_over_frequency, return_difference_sigma
-from jflex._sweep import (
+import jflex.batch._sweep
+from jflex.batch import (
     DEFAULT_FREQUENCIES,
-    MODAL_CONDITION_MAX,
     SWEEP_CSV_COLUMNS,
     CompensatorController,
     FullStateController,
+    sweep,
+    sweep_parameters,
+)
+from jflex.batch._sweep import (
+    MODAL_CONDITION_MAX,
     _loop_matrices,
     _ModalSensitivity,
     _scaled_plant,
     _smallest_singular_value,
-    read_sweep_csv,
-    sweep,
-    sweep_command,
-    sweep_parameters,
 )
+from jflex.design import (
+    CompensatorStructure,
+    closed_loop_plant_modes,
+    ltr_problem,
+    min_sigma_over_frequency,
+    return_difference_sigma,
+)
+from jflex.report import read_sweep_csv, sweep_command
 
 # 1 degree apart near 0 and beyond 107 deg, where the q2 = 0 LQR loses stability (found by the sweep itself,
 # the tests only need a grid that has both stable and unstable points).
@@ -43,7 +50,7 @@ def stabilising_compensator():
 
     Shared with tests/test_multimodel.py (same module object), so it is computed once per session.
     """
-    from jflex._optimise import stabilising_start
+    from jflex.design import stabilising_start
 
     model = jflex.arm_model(jflex.ArmParams.paper_mu())
     plant = jflex.fast_subsystem(model, 0.0)
@@ -85,7 +92,7 @@ def test_sweep_at_q2_zero_equals_single_point(full_state_sweep, compensator_swee
     assert r.q2[I0] == 0.0
     np.testing.assert_allclose(r.damping[I0], np.asarray(lqr0.damping), rtol=1e-10)
     np.testing.assert_allclose(r.spectral_abscissa[I0], np.max(np.real(lqr0.closed_loop_eigenvalues)), rtol=1e-10)
-    # sigma_min against the eager numpy routine of jflex._robustness (2000-point grid, 60 golden steps).
+    # sigma_min against the eager numpy routine of jflex.design (2000-point grid, 60 golden steps).
     s, _ = min_sigma_over_frequency(plant0, lqr0.K)
     np.testing.assert_allclose(r.sigma_min[I0], s, rtol=1e-6)
     # Compensator: plant-mode damping by eigenvector share (sweep) vs by frequency matching (robustness).
@@ -118,7 +125,7 @@ def _modal(ctrl, plant):
 
 def test_modal_sensitivity_equals_direct_svd(plant0, lqr0, compensator0):
     # 1 / sigma_max of (I + L)^-1 = I - C_L (sI - A_cl)^-1 B_L in the closed loop's modal coordinates (what the
-    # sweep evaluates on its grid) against the SVD of I + L by direct solves (jflex._robustness).
+    # sweep evaluates on its grid) against the SVD of I + L by direct solves (jflex.design).
     w = np.logspace(-2, 3, 7)
     for ctrl, arg, kw in (
         (FullStateController(lqr0.K), lqr0.K, {}),
@@ -144,9 +151,9 @@ def test_modal_guard_flags_a_near_defective_loop():
 
 def test_direct_fallback_equals_modal_sweep(monkeypatch, paper_mu_model, lqr0, full_state_sweep):
     # With the guard forced (every point distrusted), sigma_min comes from direct solves
-    # (jflex._robustness.min_sigma_over_frequency on the same grid): the same numbers as the modal sweep.
+    # (jflex.design.min_sigma_over_frequency on the same grid): the same numbers as the modal sweep.
     assert not full_state_sweep.modal_fallback.any()  # the normal sweep needed no fallback on this grid
-    monkeypatch.setattr(jflex._sweep, "MODAL_CONDITION_MAX", 0.0)
+    monkeypatch.setattr(jflex.batch._sweep, "MODAL_CONDITION_MAX", 0.0)
     res = sweep(paper_mu_model, Q2_GRID, lqr0)
     assert res.modal_fallback.all()
     np.testing.assert_allclose(res.sigma_min, full_state_sweep.sigma_min, rtol=1e-9)
@@ -232,7 +239,7 @@ def test_sharded_over_two_cpu_devices_equals_unsharded():
     script = textwrap.dedent(
         """
         import jax, numpy as np, jflex
-        from jflex._sweep import sweep
+        from jflex.batch import sweep
         assert len(jax.devices()) == 2, jax.devices()
         model = jflex.arm_model(jflex.ArmParams.paper_mu())
         d = jflex.full_state_design(jflex.fast_subsystem(model, 0.0))

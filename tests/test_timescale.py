@@ -1,4 +1,4 @@
-"""Two-time-scale model (jflex._timescale) and the fast subsystem of eq. (14, 16)."""
+"""Two-time-scale model (jflex.model) and the fast subsystem of eq. (14, 16)."""
 
 import jax
 import jax.numpy as jnp

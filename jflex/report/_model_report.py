@@ -1,74 +1,21 @@
 """The reproduction report: report.json sections, report.md, the model comparison.
 
 Each part of the reproduction contributes one section: ``model`` (this module),
-``paper_fast_design`` (`jflex._design_report`), ``simulation``
-(`jflex._sim_report`). `write_report` writes report.json and a readable
+``paper_fast_design`` (`jflex.report`), ``simulation``
+(`jflex.report`). `write_report` writes report.json and a readable
 report.md that puts every paper number beside jflex's.
 """
 
 from __future__ import annotations
 
-import csv
 import json
-import math
 import os
-from typing import Any
 
 import numpy as np
 
-from . import _paper
-from ._dynamics import arm_model
-from ._params import ArmParams
-from ._timescale import two_time_scale
-
-
-def to_jsonable(value: Any) -> Any:
-    """Convert arrays and numpy scalars (nested in dicts/lists) to plain JSON types.
-
-    Non-finite floats become None (JSON has no NaN or infinity).
-    """
-    if isinstance(value, dict):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    if hasattr(value, "shape") and hasattr(value, "dtype"):
-        return to_jsonable(np.asarray(value).tolist())
-    if isinstance(value, (np.floating, float)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.bool_,)):
-        return bool(value)
-    return value
-
-
-def write_csv(path: str | os.PathLike, rows: list[dict], fieldnames: list[str] | None = None) -> str:
-    """Write dict rows as a CSV file (atomically: a partial file never replaces a finished one).
-
-    Arguments:
-        path: the file.
-        rows: one dict per row.
-        fieldnames: the columns, in order (default: the first row's keys).
-
-    Returns:
-        The path, as a string.
-
-    Raises:
-        ValueError: no rows and no fieldnames (the columns would be unknown).
-    """
-    if fieldnames is None:
-        if not rows:
-            raise ValueError("write_csv needs rows or fieldnames")
-        fieldnames = list(rows[0])
-    path = os.fspath(path)
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(fieldnames))
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
-    return path
+from ..model import ArmParams, arm_model, two_time_scale
+from ..model import paper as _paper
+from ._io import to_jsonable
 
 
 def model_section(params: ArmParams | None = None) -> dict:

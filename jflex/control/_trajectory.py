@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from . import _paper
+from ..model import paper as _paper
 
 
 def _concrete(x) -> bool:

@@ -1,6 +1,6 @@
 """Exact first and second derivatives of the LTR cost and of the log-trace barrier.
 
-The Newton optimiser of `jflex._optimise` needs, at every iterate, the value,
+The Newton optimiser of `jflex.design` needs, at every iterate, the value,
 gradient and Hessian of
 
     J(G) = trace(Q_t(G) L),   A_s L + L A_s^T + X0~ = 0          (eq. 21-22),
@@ -41,7 +41,7 @@ that function's docstring. Its fallback (and its ``solver="kron"``) is
 ``jax.hessian`` through `solve_lyapunov`, not a Kronecker factorisation.
 
 Kronecker solver (the reference, and the fallback). The Kronecker form of each
-operator is factored once (`jflex._linalg._kron_factor`) and shared by the
+operator is factored once (`jflex.linalg.kron_factor`) and shared by the
 primal, adjoint and p q tangent solves
 
     dL_k = L_s^{-1}(dA L + L dA^T),           dS_k = L_s^{-T}(dA^T S + S dA + dQ_t),
@@ -76,8 +76,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Complex, Float
 
-from ._compensator import LTRProblem, closed_loop
-from ._linalg import _kron_factor, _kron_solve, solve_lyapunov
+from ..linalg import kron_factor, kron_solve, solve_lyapunov
+from ._ltr import LTRProblem, closed_loop
 
 SOLVERS = ("auto", "eig", "kron")
 
@@ -327,21 +327,21 @@ def _unit_directions(problem: LTRProblem, G):
 def _cost_kron(problem: LTRProblem, G, shift):
     n = problem.A_aug.shape[0]
     B, C, R = problem.B_aug, problem.C_aug, problem.R
-    factor = _kron_factor(closed_loop(problem, G) + shift * jnp.eye(n))
+    factor = kron_factor(closed_loop(problem, G) + shift * jnp.eye(n))
     RGC = R @ G @ C
     Qt = problem.Q + C.T @ G.T @ RGC
-    L = _kron_solve(factor, problem.X0)
-    S = _kron_solve(factor, Qt, transpose=True)
+    L = kron_solve(factor, problem.X0)
+    S = kron_solve(factor, Qt, transpose=True)
     J = jnp.trace(Qt @ L)
     LCt = L @ C.T
     grad = 2.0 * (RGC @ LCt - B.T @ S @ LCt)
 
     E, dA = _unit_directions(problem, G)
     dAt = jnp.swapaxes(dA, -1, -2)
-    dL = _kron_solve(factor, dA @ L + L @ dAt)
+    dL = kron_solve(factor, dA @ L + L @ dAt)
     RE_C = jnp.einsum("ij,kjl,lm->kim", R, E, C)
     dQt = jnp.swapaxes(RE_C, -1, -2) @ (G @ C) + (G @ C).T @ RE_C
-    dS = _kron_solve(factor, dAt @ S + S @ dA + dQt, transpose=True)
+    dS = kron_solve(factor, dAt @ S + S @ dA + dQt, transpose=True)
     dgrad = 2.0 * (RE_C @ LCt + RGC @ dL @ C.T - B.T @ dS @ LCt - B.T @ S @ dL @ C.T)
     H = dgrad.reshape(G.size, G.size)
     return J, grad, 0.5 * (H + H.T)
@@ -351,17 +351,17 @@ def _log_trace_kron(problem: LTRProblem, G, shift):
     n = problem.A_aug.shape[0]
     B, C = problem.B_aug, problem.C_aug
     eye = jnp.eye(n)
-    factor = _kron_factor(closed_loop(problem, G) + shift * eye)
-    X = _kron_solve(factor, eye)
-    Sm = _kron_solve(factor, eye, transpose=True)
+    factor = kron_factor(closed_loop(problem, G) + shift * eye)
+    X = kron_solve(factor, eye)
+    Sm = kron_solve(factor, eye, transpose=True)
     T = jnp.trace(X)
     XCt = X @ C.T
     gT = -2.0 * B.T @ Sm @ XCt
 
     _, dA = _unit_directions(problem, G)
     dAt = jnp.swapaxes(dA, -1, -2)
-    dX = _kron_solve(factor, dA @ X + X @ dAt)
-    dSm = _kron_solve(factor, dAt @ Sm + Sm @ dA, transpose=True)
+    dX = kron_solve(factor, dA @ X + X @ dAt)
+    dSm = kron_solve(factor, dAt @ Sm + Sm @ dA, transpose=True)
     HT = (-2.0 * B.T @ (dSm @ XCt + Sm @ dX @ C.T)).reshape(G.size, G.size)
     return (jnp.log(T), *_log_of_trace(T, gT, 0.5 * (HT + HT.T)))
 

@@ -1,7 +1,7 @@
 """Lagrangian dynamics of the two-link flexible arm (paper eq. 1-3).
 
 Generalised coordinates theta = (q1, q2, d11, d12, d21, d22): joint angles and the
-modal amplitudes of the clamped-mass modes (`jflex._modes`).
+modal amplitudes of the clamped-mass modes (`jflex.model`).
 
 Kinematics (planar, base frame at joint 1, R(a) the rotation by a):
 - a point at abscissa x of link 1:  p1(x) = R(q1) (x, w1(x)),  w1 = phi_11 d11 + phi_12 d12;
@@ -376,6 +376,20 @@ def _gravity_forces(model: ArmModel, theta):
         ii.modal[0] * c1 + slope1 * link2,
         ii.modal[1] * c2,
     ])
+
+
+def nonlinear_forces(params: ArmParams | ArmModel, theta, theta_dot) -> Float[Array, "6"]:
+    """h(theta, theta_dot) of eq. (1): gravity, Coriolis and centrifugal forces, N m.
+
+    Arguments:
+        params: `ArmParams` or `ArmModel`.
+        theta: (6,) coordinates (q, d).
+        theta_dot: (6,) their rates.
+
+    Returns:
+        (6,) forces h, so that M theta_ddot + h + (0, K d) = (u, 0).
+    """
+    return _nonlinear_forces(arm_model(params), _check_theta(theta), _check_theta(theta_dot, "theta_dot"))
 
 
 class DynamicsTerms(NamedTuple):

@@ -11,11 +11,11 @@ from __future__ import annotations
 import dataclasses
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..validation import is_concrete
 from . import _paper
 
 
@@ -32,9 +32,6 @@ def _scalar(value, name: str) -> Array:
         raise ValueError(f"ArmParams.{name} must be a scalar, got shape {arr.shape}")
     return arr
 
-
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
 
 
 class ArmParams(eqx.Module):
@@ -101,7 +98,7 @@ class ArmParams(eqx.Module):
             "gravity",
         ):
             value = getattr(self, name)
-            if not _is_concrete(value):
+            if not is_concrete(value):
                 continue
             arr = np.asarray(value)
             if not np.all(np.isfinite(arr)):

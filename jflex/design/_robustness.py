@@ -20,11 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._compensator import CompensatorStructure
-from ._linalg import modal_damping
+from ..linalg import modal_damping
+from ._ltr import CompensatorStructure
 
 
-def _loop_state_space(system, controller, structure: CompensatorStructure | None = None):
+def loop_state_space(system, controller, structure: CompensatorStructure | None = None):
     """(A_L, B_L, C_L) of the loop transfer L(s) = C_L (sI - A_L)^-1 B_L (broken at the plant input)."""
     A = jnp.asarray(system.A, dtype=jnp.float64)
     B = jnp.asarray(system.B, dtype=jnp.float64)
@@ -71,7 +71,7 @@ def return_difference_sigma(
         Singular values, shape (k, m), in decreasing order along the last axis.
         Pure JAX: jit-compatible, and vmap-able over the frequencies.
     """
-    A_L, B_L, C_L = _loop_state_space(system, controller, structure)
+    A_L, B_L, C_L = loop_state_space(system, controller, structure)
     omegas = jnp.asarray(omegas, dtype=jnp.float64)
     if omegas.ndim != 1:
         raise ValueError(f"omegas must be 1-D, got shape {omegas.shape}")
@@ -121,7 +121,7 @@ def min_sigma_over_frequency(
         (sigma_min, frequency).
     """
     omegas = np.logspace(-3, 4, 2000) if omegas is None else np.asarray(omegas)
-    loop = _loop_state_space(system, controller, structure)
+    loop = loop_state_space(system, controller, structure)
 
     def f(w):
         return _smallest_sigma_on_grid(*loop, w)
@@ -160,7 +160,7 @@ def closed_loop_plant_modes(system, controller, *, structure: CompensatorStructu
         via `modal_damping`), ``eigenvalues`` (all closed-loop poles) and
         ``compensator_poles`` (those not counted as plant modes).
     """
-    A_L, B_L, C_L = _loop_state_space(system, controller, structure)
+    A_L, B_L, C_L = loop_state_space(system, controller, structure)
     A_cl = A_L - B_L @ C_L
     ev = np.linalg.eigvals(np.asarray(A_cl))
     s = np.asarray(system.A).shape[0]

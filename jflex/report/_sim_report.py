@@ -23,14 +23,22 @@ import time
 import jax
 import numpy as np
 
-from . import _paper
-from ._control import SIMULATION_COMPENSATOR, FastDesign, fast_design, paper_controllers
-from ._dynamics import arm_model
-from ._fast import paper_fast_subsystem
-from ._params import ArmParams
-from ._simulate import linearised_loop, simulate, simulation_metrics
-from ._timescale import fast_subsystem, two_time_scale
-from ._trajectory import ReferenceTrajectory
+from ..control import (
+    SIMULATION_COMPENSATOR,
+    FastDesign,
+    ReferenceTrajectory,
+    fast_design,
+    paper_controllers,
+)
+from ..model import (
+    ArmParams,
+    arm_model,
+    fast_subsystem,
+    paper_fast_subsystem,
+    two_time_scale,
+)
+from ..model import paper as _paper
+from ..sim import linearised_loop, simulate, simulation_metrics
 
 CONTROLLERS = ("slow", "composite_full_state", "composite_output")
 LABELS = {
@@ -80,7 +88,7 @@ def default_designs(quick: bool = False, params: ArmParams | None = None) -> dic
 
 
 def _tip_target(reference: ReferenceTrajectory, model):
-    from ._dynamics import rigid_tip_position
+    from ..model import rigid_tip_position
 
     return np.asarray(rigid_tip_position(model, reference.qf))
 

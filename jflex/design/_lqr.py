@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Complex, Float
 
-from . import _paper
-from ._fast import FastSubsystem
-from ._linalg import lqr, modal_damping
+from ..linalg import lqr, modal_damping
+from ..model import FastSubsystem
+from ..model import paper as _paper
 
 
 class FullStateDesign(eqx.Module):

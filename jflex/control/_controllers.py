@@ -47,11 +47,18 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import _paper
-from ._dynamics import N_JOINTS, ArmModel, _nonlinear_forces, arm_model
-from ._fast import FastSubsystem, paper_fast_subsystem
-from ._params import ArmParams
-from ._timescale import fast_subsystem, two_time_scale
+from ..model import (
+    N_JOINTS,
+    ArmModel,
+    ArmParams,
+    FastSubsystem,
+    arm_model,
+    fast_subsystem,
+    nonlinear_forces,
+    paper_fast_subsystem,
+    two_time_scale,
+)
+from ..model import paper as _paper
 from ._trajectory import ReferenceTrajectory
 
 
@@ -169,7 +176,7 @@ class SlowControl(AbstractController):
         """
         v = self.commanded_acceleration(t, q, q_dot)
         zeros = jnp.zeros(4)
-        forces = _nonlinear_forces(model, jnp.concatenate([q, zeros]), jnp.concatenate([q_dot, zeros]))
+        forces = nonlinear_forces(model, jnp.concatenate([q, zeros]), jnp.concatenate([q_dot, zeros]))
         f1s, f2s = forces[:N_JOINTS], forces[N_JOINTS:]
         ts = two_time_scale(model, q[1])
         u_s = ts.M11s @ v + f1s
@@ -379,7 +386,7 @@ def fast_design(system: FastSubsystem, compensator: bool = True, source: str = "
     Returns:
         A `FastDesign`.
     """
-    from ._lqr_design import full_state_design
+    from ..design import full_state_design
 
     K = full_state_design(system).K
     if not compensator:
@@ -393,8 +400,7 @@ def _design_compensator(system: FastSubsystem, K, obs_indices=None, rho=None, **
 
     Raises ``RuntimeError`` if the design did not converge to a stabilising gain.
     """
-    from ._compensator import ltr_problem
-    from ._optimise import design_compensator
+    from ..design import design_compensator, ltr_problem
 
     problem_options = {}
     if obs_indices is not None:

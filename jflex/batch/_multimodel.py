@@ -4,7 +4,7 @@ Gain scheduling (`gain_schedule`): at every q2 of a grid, the full-state LQR of
 eq. (15) is redone for the fast subsystem at that q2 (K*(q2)), and the LTR
 compensator of eq. (17-27) for it, all in one vmapped call, warm-started from
 one gain (normally the q2 = 0 design). The optimiser is the interior-point /
-trust-region Newton loop of `jflex._optimise` (its ``lax.while_loop`` core, which
+trust-region Newton loop of `jflex.design` (its ``lax.while_loop`` core, which
 vmaps over problems), with the canonical formulation: minimise J(G) subject to
 a spectral abscissa of A~ - B~ G C~ of at most -margin. Every element says
 whether it converged; nothing is averaged.
@@ -14,7 +14,7 @@ configurations at once (q2 values and optionally payloads), minimising the sum
 or a smooth maximum (T log sum exp(J_i / T)) of the LTR costs J_i of eq. (21),
 each with the full-state target K* and the plant of its own configuration, with
 the margin required at every one; afterwards its closed loop is checked on a
-fine q2 grid with `jflex._sweep.sweep`.
+fine q2 grid with `jflex.batch.sweep`.
 """
 
 from __future__ import annotations
@@ -28,30 +28,38 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from . import _paper
-from ._batch import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
-from ._compensator import CompensatorStructure, closed_loop, ltr_cost, ltr_problem
-from ._dynamics import ArmModel, arm_model
-from ._linalg import lqr, spectral_abscissa
-from ._optimise import (
-    _BARRIER_DEFAULTS,
+from ..design import (
+    BARRIER_DEFAULTS,
     KKT_TOLERANCE,
-    _barrier_newton_run,
-    _feasible,
-    _Objective,
-    _phi_model,
-    _sum_models,
+    CompensatorStructure,
+    Objective,
+    barrier_newton_run,
+    closed_loop,
+    is_feasible,
+    ltr_cost,
+    ltr_problem,
+    phi_model,
     stabilising_start,
+    sum_models,
 )
-from ._params import ArmParams
-from ._sweep import CompensatorController, SweepResult, _scaled_plant, as_controller, check_grid, sweep
-from ._timescale import fast_subsystem, two_time_scale
+from ..linalg import lqr, spectral_abscissa
+from ..model import ArmModel, ArmParams, arm_model, fast_subsystem, two_time_scale
+from ..model import paper as _paper
+from ._sharding import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
+from ._sweep import (
+    CompensatorController,
+    SweepResult,
+    _scaled_plant,
+    as_controller,
+    check_grid,
+    sweep,
+)
 
-#: Options of the batched interior-point loop: the single design's (`jflex._optimise`; mu0 relative
+#: Options of the batched interior-point loop: the single design's (`jflex.design`; mu0 relative
 #: to J(G0)) with a larger iteration budget. mu0 = 1e-4: from the q2 = 0 stabilising start, (1, 3),
 #: rho = 1e-6, 60 inner iterations, the loop ends at J 33.7 at q2 = 0 and 17.3 at q2 = 45 deg
 #: against 65.7 and 74.8 with mu0 = 1e-2 (and 37.5, 17.5 with mu0 = 1e-6).
-BATCH_DEFAULTS = {**_BARRIER_DEFAULTS, "max_iterations": 3000}
+BATCH_DEFAULTS = {**BARRIER_DEFAULTS, "max_iterations": 3000}
 
 
 def _options(options: dict) -> dict:
@@ -79,7 +87,7 @@ _map_compiled: dict = {}
 
 
 def sharded_sequential_map(fn, batched, *, static=None, devices=None):
-    """Like `jflex._batch.batch_map`, but each device maps ``fn`` over its shard with ``lax.map``.
+    """Like `jflex.batch.batch_map`, but each device maps ``fn`` over its shard with ``lax.map``.
 
     The batch axis is split over a 1-D mesh of the devices with ``jax.shard_map``;
     inside a shard the elements run one after the other in one compiled loop
@@ -172,11 +180,11 @@ def _schedule_kernel(q2, static):
     plant = fast_subsystem(model, q2)
     problem, K_full = _problem_at(plant, start.structure.obs_indices, rho)
     G0 = start.G
-    obj = _Objective(problem, G0)
-    ok0 = _feasible(obj, G0, margin, None)
-    model = _phi_model(obj, "margin", margin, None)
+    obj = Objective(problem, G0)
+    ok0 = is_feasible(obj, G0, margin, None)
+    model = phi_model(obj, "margin", margin, None)
     mu0 = opts["mu0"] * ltr_cost(problem, jnp.where(ok0, G0, 0.0), check=False)
-    st = _barrier_newton_run(
+    st = barrier_newton_run(
         model, G0, jnp.where(ok0, mu0, 1.0), mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
         inner_tol=opts["inner_tol"], max_inner=opts["max_inner"], max_iterations=opts["max_iterations"],
         max_stages=opts["max_stages"],
@@ -258,40 +266,6 @@ def gain_schedule(
     return GainSchedule(q2=q2, **{k: np.asarray(v) for k, v in out.items()}, structure=start.structure)
 
 
-def plot_gain_schedule(path: str, schedule: GainSchedule, *, title: str | None = None) -> str:
-    """The compensator gains N, P_w and the full-state gains against q2 (symlog axes); non-converged q2 marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    q = np.degrees(np.asarray(schedule.q2))
-    ok = np.asarray(schedule.converged)
-    fig, axes = plt.subplots(3, 1, figsize=(8, 10), sharex=True)
-    p = schedule.structure.order
-    for name, gains, ax in (("N", schedule.N, axes[0]), ("P_w", schedule.P_w, axes[1])):
-        for i in range(p):
-            for j in range(gains.shape[2]):
-                ax.plot(q, gains[:, i, j], lw=1)
-        ax.set_yscale("symlog", linthresh=1.0)
-        ax.set_ylabel(f"{name} entries")
-    K = np.asarray(schedule.K_full)
-    for i in range(K.shape[1]):
-        for j in range(K.shape[2]):
-            axes[2].plot(q, K[:, i, j], lw=1)
-    axes[2].set_ylabel("full-state K entries")
-    for ax in axes:
-        for qi in q[~ok]:
-            ax.axvline(qi, color="r", alpha=0.3, lw=2)
-        ax.grid(True, alpha=0.3)
-    axes[2].set_xlabel("q2 (deg)")
-    axes[0].set_title(title or "Gain schedule over q2 (red: element did not converge)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 # --------------------------------------------------------------------------- multi-model design
 
 
@@ -344,9 +318,9 @@ def _multi_model(objs, margin, temperature, aggregate):
     A Python loop over the configurations (unrolled), not a vmap: a vmap inside the
     while_loop body deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see gain_schedule).
     """
-    models = [_phi_model(obj, "margin", margin, None) for obj in objs]
+    models = [phi_model(obj, "margin", margin, None) for obj in objs]
     if aggregate == "sum":
-        return _sum_models(models)
+        return sum_models(models)
 
     def model(G, mu):
         values, grads, hessians = (jnp.stack(x) for x in zip(*(m(G, mu) for m in models)))
@@ -367,7 +341,7 @@ def _multi_model(objs, margin, temperature, aggregate):
 @eqx.filter_jit
 def _multi_model_run(objs, G0, mu0, margin, temperature, aggregate, opts):
     model = _multi_model(objs, margin, temperature, aggregate)
-    return _barrier_newton_run(model, G0, mu0, mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
+    return barrier_newton_run(model, G0, mu0, mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
                                inner_tol=opts["inner_tol"], max_inner=opts["max_inner"],
                                max_iterations=opts["max_iterations"], max_stages=opts["max_stages"])
 
@@ -456,7 +430,7 @@ def multi_model_design(
                 f"(spectral abscissa {alpha:.4g}): give a start that stabilises every design configuration, "
                 "or start=None"
             )
-    objs = [_Objective(p, start.G) for p in problems]
+    objs = [Objective(p, start.G) for p in problems]
     costs0 = np.array([float(ltr_cost(p, start.G, check=False)) for p in problems])
     T = temperature * float(np.max(costs0))
     opts = _options(options)

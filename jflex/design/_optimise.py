@@ -20,22 +20,22 @@ the margin holds, and -> inf like -log(distance) at the margin) and X_r the
 Lyapunov equation of the Cayley transform of A_c / max_pole_magnitude (finite
 iff all poles lie inside that disc), is minimised for a decreasing sequence of
 mu by a trust-region Newton method with the exact Hessian (the closed forms of
-`jflex._ltr_derivatives`: one eigendecomposition of the closed loop per point,
+`jflex.design`: one eigendecomposition of the closed loop per point,
 a Kronecker factorisation where that is not accurate; the pole-magnitude
 barrier through the Cayley transform in the same eigen basis; all checked
 against jax.hessian through `solve_lyapunov` in the tests), in coordinates
 relative to the gains of each stage (the gains reach 1e4 to 1e7 at
 rho = 1e-6). Every trial point that violates the margin is rejected. The loop
 is driven from Python in compiled chunks of iterations (see
-`_trust_region_loop`); `_barrier_newton_run` runs the same body in a
+`_trust_region_loop`); `barrier_newton_run` runs the same body in a
 `lax.while_loop` for callers that need it inside a compiled batch (the gain
-schedule and the multi-model design of `jflex._multimodel`).
+schedule and the multi-model design of `jflex.batch`).
 
 The default call (no G0) makes the runs of `DEFAULT_PORTFOLIO` from the
 default start and from `DEFAULT_STARTS` - 1 seeded perturbations of it
 (`perturbed_starts`), keeps the lowest J, and polishes it with a long run at
 the smallest barrier weights (`POLISH_OPTIONS`). With a pole-magnitude bound it then runs
-the active-set phase (`jflex._active_set`): Newton on the face of the active
+the active-set phase (`jflex.design`): Newton on the face of the active
 constraints, which reaches the KKT point the interior point only approaches.
 
 Other methods, on the same barrier function and mu schedule (optax L-BFGS with
@@ -57,7 +57,23 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float
 
-from ._compensator import (
+from ..linalg import solve_lyapunov, spectral_abscissa
+from ..linalg import trust_region_step_eigh as _trust_region_step_eigh
+from ._active_set import (
+    CLUSTER_FORMS,
+    FACE_TOLERANCE,
+    FAST_PAIR_CONSTRAINTS,
+    PAIR_CONSTRAINTS,
+    SINGLE_CONSTRAINTS,
+    _cluster_values,
+    _pair_basis,
+    _tracked,
+    eigenvalue_conditions,
+    face_newton,
+    is_closed_pair,
+)
+from ._active_set import CONSTRAINTS as FACE_CONSTRAINTS
+from ._ltr import (
     LTRProblem,
     _check_gain,
     closed_loop,
@@ -66,12 +82,13 @@ from ._compensator import (
     ltr_problem,
     moerder_calise_gain,
 )
-from ._linalg import solve_lyapunov, spectral_abscissa
-from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
-from ._trust_region import trust_region_step_eigh as _trust_region_step_eigh
-from ._active_set import CLUSTER_FORMS, FACE_TOLERANCE, FAST_PAIR_CONSTRAINTS, PAIR_CONSTRAINTS, SINGLE_CONSTRAINTS
-from ._active_set import CONSTRAINTS as FACE_CONSTRAINTS
-from ._active_set import _cluster_values, _pair_basis, _tracked, eigenvalue_conditions, face_newton, is_closed_pair
+from ._ltr_derivatives import (
+    cayley_transform,
+    derivatives,
+    eigen_factor,
+    term_derivatives,
+    term_values,
+)
 
 METHODS = ("barrier-newton", "lbfgs", "adam", "moerder-calise")
 FORMULATIONS = ("margin", "shifted")
@@ -86,7 +103,7 @@ def _eigvals(M):
     return jnp.linalg.eigvals(jax.lax.stop_gradient(M))
 
 
-def _feasible(obj, G, margin, max_pole_magnitude):
+def is_feasible(obj, G, margin, max_pole_magnitude):
     ev = _eigvals(closed_loop(obj.problem, G))
     ok = jnp.max(jnp.real(ev)) < -margin
     if max_pole_magnitude is not None:
@@ -107,7 +124,7 @@ def _barrier(problem, G, margin, max_pole_magnitude):
 
 def _phi(problem, G, mu, formulation, margin, max_pole_magnitude):
     """phi(G, mu): J (J of the shifted loop for "shifted") plus mu times the barrier; inf where infeasible."""
-    ok = _feasible(problem, G, margin, max_pole_magnitude)
+    ok = is_feasible(problem, G, margin, max_pole_magnitude)
     # Infeasible points are mapped to a fixed stable loop before the solves so
     # that no NaN is produced; their value is then replaced by inf.
     Gs = jnp.where(ok, G, jax.lax.stop_gradient(problem.G_safe))
@@ -121,7 +138,7 @@ def _phi(problem, G, mu, formulation, margin, max_pole_magnitude):
     return jnp.where(ok & jnp.isfinite(value) & (value > 0), value, jnp.inf)
 
 
-class _Objective(eqx.Module):
+class Objective(eqx.Module):
     """The problem and a feasible gain (used in place of infeasible trial points)."""
 
     problem: LTRProblem
@@ -131,7 +148,7 @@ class _Objective(eqx.Module):
 def _autodiff_model(phi):
     """model(G, mu) -> (phi, grad phi, Hessian (k, k)) by ``jax.value_and_grad`` and ``jax.hessian``.
 
-    The reference against which the tests check the closed forms of `_phi_model`.
+    The reference against which the tests check the closed forms of `phi_model`.
     """
     vg = jax.value_and_grad(phi)
     hess = jax.hessian(phi)
@@ -178,14 +195,14 @@ def _as_model(model) -> _Model:
     return _Model(value, lambda G, mu, out: out)
 
 
-def _phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
+def phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
     """The `_Model` of `_phi`, the same function (inf where infeasible).
 
-    The derivatives are the closed forms of `jflex._ltr_derivatives`: one
+    The derivatives are the closed forms of `jflex.design`: one
     eigendecomposition of the closed loop serves the feasibility test, J, the
     margin barrier and the pole-magnitude barrier (``solver``, see
-    `jflex._ltr_derivatives.derivatives`). The first phase
-    (`jflex._ltr_derivatives.term_values`) costs the eigendecomposition and one
+    `jflex.design.derivatives`). The first phase
+    (`jflex.design.term_values`) costs the eigendecomposition and one
     Lyapunov solve per term, about a third of the whole; the second
     (`term_derivatives`) adds the adjoint solves, the Hessians and, where the
     eigen basis is not accurate, the Kronecker fallback.
@@ -264,7 +281,7 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
     changes. Under vmap the conditionals become selects and every phase is
     computed.
 
-    `_barrier_newton_run` runs them in a `lax.while_loop` (jit-, vmap- and
+    `barrier_newton_run` runs them in a `lax.while_loop` (jit-, vmap- and
     `lax.map`-compatible); `_barrier_newton_host` drives the same body from
     Python, `HOST_LOOP_CHUNK` iterations per compiled call (measured on CPU,
     jax 0.10.2, 300 iterations on the paper problem (2, 2): 0.43 s in one
@@ -344,7 +361,7 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
     return init, cond, body
 
 
-def _barrier_newton_run(model, G0, mu0, **loop_options):
+def barrier_newton_run(model, G0, mu0, **loop_options):
     """Interior-point / trust-region Newton loop in a `lax.while_loop` (jit- and vmap-compatible)."""
     init, cond, body = _trust_region_loop(model, **loop_options)
     return jax.lax.while_loop(cond, body, init(G0, mu0))
@@ -376,7 +393,7 @@ def _host_loop_chunk(make_model, args, st, loop_options, chunk):
 
 
 def _barrier_newton_host(make_model, args, G0, mu0, loop_options, on_chunk=None):
-    """The loop of `_barrier_newton_run` driven from Python, `HOST_LOOP_CHUNK` iterations per compiled call.
+    """The loop of `barrier_newton_run` driven from Python, `HOST_LOOP_CHUNK` iterations per compiled call.
 
     ``make_model(*args)`` returns model(G, mu) (see `_trust_region_loop`);
     ``args`` is a pytree (arrays traced, so a new problem of the same shapes
@@ -521,10 +538,10 @@ def _stabilise_model(problems, c):
         (b, g, H), = derivatives(problem, G, (("log_trace", -c),), factor=factor, skip_fallback=~ok)
         return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
 
-    return _sum_models([functools.partial(one, p) for p in problems])
+    return sum_models([functools.partial(one, p) for p in problems])
 
 
-def _sum_models(models):
+def sum_models(models):
     """model(G, mu) -> the sums of the models' (value, gradient, Hessian); inf if any value is.
 
     A Python sum, not a vmap: a vmap of the models inside the optimiser's loop
@@ -554,7 +571,7 @@ def _active_constraints(problem, G, margin, max_pole_magnitude, rel_tol):
     The margin is c = alpha(A_c) + margin and the bound c = (max |lambda| - bound) / bound, unless the
     eigenvalue that carries it is about to coalesce with another (condition number above
     `DEFECTIVE_CONDITION`, where it is not differentiable) and forms a conjugate or real pair with it:
-    then the pair's cluster constraints of `jflex._active_set` (`PAIR_CONSTRAINTS`,
+    then the pair's cluster constraints of `jflex.design` (`PAIR_CONSTRAINTS`,
     `FAST_PAIR_CONSTRAINTS`; each of the two counted if nearly active).
     """
     B, C = problem.B_aug, problem.C_aug
@@ -622,7 +639,7 @@ def kkt_residual(
     or conjugate pair); where that eigenvalue is about to coalesce with another
     (condition number above `DEFECTIVE_CONDITION`, where it is not
     differentiable), the constraint is replaced by its pair's two cluster
-    constraints (`jflex._active_set.PAIR_CONSTRAINTS`, `FAST_PAIR_CONSTRAINTS`),
+    constraints (`jflex.design.PAIR_CONSTRAINTS`, `FAST_PAIR_CONSTRAINTS`),
     each with its own multiplier. The minimum is searched, not solved: for each support,
     the least-squares multipliers of stationarity, scaled by t in (0, 1] on a
     grid of 1000 (the maximum is convex along that ray), and nu = 0; so the
@@ -771,7 +788,7 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
 # --------------------------------------------------------------------------- methods
 
 
-_BARRIER_DEFAULTS = dict(mu0=1e-4, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=60,
+BARRIER_DEFAULTS = dict(mu0=1e-4, mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=60,
                          max_iterations=1500, max_stages=200)
 
 #: The runs of the default ``rho_continuation="portfolio"``, each from the same start: (continuation, mu0),
@@ -786,10 +803,10 @@ DEFAULT_PORTFOLIO = ((False, 1e-4), (False, 1e-2), (True, 1e-4), (True, 1e-2))
 
 
 def _barrier_options(options):
-    unknown = set(options) - set(_BARRIER_DEFAULTS)
+    unknown = set(options) - set(BARRIER_DEFAULTS)
     if unknown:
         raise ValueError(f"unknown options for barrier-newton: {sorted(unknown)}")
-    return {**_BARRIER_DEFAULTS, **options}
+    return {**BARRIER_DEFAULTS, **options}
 
 
 def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, options, on_chunk=None):
@@ -798,7 +815,7 @@ def _run_barrier_newton(obj, G0, formulation, margin, max_pole_magnitude, option
     loop_options = tuple(sorted((k, v) for k, v in opts.items() if k not in ("mu0", "max_iterations")))
     # max_iterations traced: a new budget does not recompile.
     loop_options += (("max_iterations", jnp.asarray(opts["max_iterations"])),)
-    st = _barrier_newton_host(_phi_model, (obj, formulation, margin, max_pole_magnitude), G0, mu0, loop_options,
+    st = _barrier_newton_host(phi_model, (obj, formulation, margin, max_pole_magnitude), G0, mu0, loop_options,
                               on_chunk)
     notes = []
     if bool(st.stalled):
@@ -1151,12 +1168,12 @@ def _continued_barrier_newton(problem, G0, rhos, formulation, margin, max_pole_m
         stage_problem = ltr_problem(problem.A, problem.B, problem.C, problem.K_full, problem.structure.obs_indices, rho)
         stage_options = {**options, "max_iterations": min(options.get("max_iterations", 10**9),
                                                            CONTINUATION_STAGE_ITERATIONS)}
-        G0, its, _, _ = _run_barrier_newton(_Objective(stage_problem, jnp.asarray(G0)), G0, formulation, margin,
+        G0, its, _, _ = _run_barrier_newton(Objective(stage_problem, jnp.asarray(G0)), G0, formulation, margin,
                                             max_pole_magnitude, stage_options, on_chunk)
         iterations += its
         stages.append(dict(rho=float(rho), cost=float(ltr_cost(stage_problem, G0, check=False)), iterations=its))
     notes = ["rho continuation " + ", ".join(f"{s['rho']:g} (J {s['cost']:.4g})" for s in stages)] if rhos else []
-    G, its, more, history = _run_barrier_newton(_Objective(problem, jnp.asarray(G0)), G0, formulation, margin,
+    G, its, more, history = _run_barrier_newton(Objective(problem, jnp.asarray(G0)), G0, formulation, margin,
                                                 max_pole_magnitude, options, on_chunk)
     return G, iterations + its, notes + more, dict(history, continuation=stages)
 
@@ -1236,8 +1253,8 @@ def design_compensator(
             that holds the constraints active at the end point (within 1e-2
             of their bound) as equalities and runs trust-region Newton on that
             face with the exact Hessian of the Lagrangian
-            (`jflex._active_set.face_newton`, at most
-            `jflex._active_set.ACTIVE_SET_MAX_ITERATIONS` iterations), in up
+            (`jflex.design.face_newton`, at most
+            `jflex.design.ACTIVE_SET_MAX_ITERATIONS` iterations), in up
             to `ACTIVE_SET_ROUNDS` rounds: after a round that did not converge,
             a constraint whose multiplier ended negative on a nearly stationary
             face (`RELEASE_STATIONARITY`) is dropped, one that
@@ -1245,9 +1262,9 @@ def design_compensator(
             nothing to change is restarted once, and a margin eigenvalue about to coalesce
             with another (condition number above `DEFECTIVE_CONDITION`, where
             the face method stalls) is replaced by the pair's cluster
-            constraints (`jflex._active_set.PAIR_CONSTRAINTS`), and likewise a
+            constraints (`jflex.design.PAIR_CONSTRAINTS`), and likewise a
             bound eigenvalue by the largest pair's
-            (`jflex._active_set.FAST_PAIR_CONSTRAINTS`); the result is kept if
+            (`jflex.design.FAST_PAIR_CONSTRAINTS`); the result is kept if
             J is not higher. It reaches the KKT point that the
             interior point only approaches (paper problem, bound 1000: (2, 2)
             relative KKT residual 9e-5 -> 1.1e-7 in 3395 iterations, 4.6 s
@@ -1322,7 +1339,7 @@ def design_compensator(
     on_chunk = record if record_iterates else None
     plans = _portfolio_runs(rho_continuation, rhos, options) if method == "barrier-newton" else [((), options)]
     runs = []  # one dict per (start, plan), in the order they ran
-    obj0 = _Objective(problem, jnp.asarray(G0))
+    obj0 = Objective(problem, jnp.asarray(G0))
     n_started = 0
     for i, S in enumerate(start_points):
         S = jnp.asarray(S)
@@ -1332,7 +1349,7 @@ def design_compensator(
                 G, its, more, hist = _continued_barrier_newton(problem, S, plan, formulation, margin,
                                                                max_pole_magnitude, run_options, on_chunk)
             elif method in ("lbfgs", "adam"):
-                G, its, more, hist = _run_optax(_Objective(problem, S), S, formulation, margin, max_pole_magnitude,
+                G, its, more, hist = _run_optax(Objective(problem, S), S, formulation, margin, max_pole_magnitude,
                                                 run_options, method)
             else:
                 G, its, hist = moerder_calise(problem, S, margin=margin, max_pole_magnitude=max_pole_magnitude,
@@ -1342,7 +1359,7 @@ def design_compensator(
     # The runs are compared on the objective they minimise (J of the shifted loop for "shifted").
     shift = margin if formulation == "shifted" else 0.0
     costs = [float(ltr_cost(problem, run["G"], shift=shift, check=False))
-             if bool(_feasible(obj0, run["G"], margin, max_pole_magnitude)) else np.inf for run in runs]
+             if bool(is_feasible(obj0, run["G"], margin, max_pole_magnitude)) else np.inf for run in runs]
     best = int(np.argmin(np.nan_to_num(costs, nan=np.inf)))
     G, history = runs[best]["G"], runs[best]["history"]
     iterations = sum(run["iterations"] for run in runs)
@@ -1377,7 +1394,7 @@ def design_compensator(
         # The best end point of a run is often far from stationary (the barrier schedule ended with the inner
         # iterations cut at max_inner): a long run at the small barrier weights continues from it.
         polish_options = {**options, **POLISH_OPTIONS}
-        Gp, its, more, _ = _run_barrier_newton(_Objective(problem, jnp.asarray(G)), G, formulation, margin,
+        Gp, its, more, _ = _run_barrier_newton(Objective(problem, jnp.asarray(G)), G, formulation, margin,
                                                max_pole_magnitude, polish_options, on_chunk)
         iterations += its
         cost_p = float(ltr_cost(problem, Gp, shift=shift, check=False))
@@ -1389,7 +1406,7 @@ def design_compensator(
             notes.extend(more)
         history = dict(_history_dict(history),
                        polish=dict(cost_before=costs[best], cost_after=cost_p, iterations=its, kept=kept))
-    if do_active_set and bool(_feasible(obj0, G, margin, max_pole_magnitude)):
+    if do_active_set and bool(is_feasible(obj0, G, margin, max_pole_magnitude)):
         G, its, more, record_phase = _active_set_phase(problem, G, margin, max_pole_magnitude)
         iterations += its
         notes.extend(more)

@@ -25,16 +25,12 @@ for the closed loop A_c = A~ - B~ G C~ (eq. 23), which must be stable.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._linalg import solve_lyapunov
-
-
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+from ..linalg import solve_lyapunov
+from ..validation import is_concrete
 
 
 class CompensatorStructure(eqx.Module):
@@ -208,7 +204,7 @@ def ltr_problem(
     K_full = jnp.asarray(K_full, dtype=jnp.float64)
     if K_full.shape != (B.shape[1], A.shape[0]):
         raise ValueError(f"K_full must be ({B.shape[1]}, {A.shape[0]}) for B {B.shape}, got {K_full.shape}")
-    if _is_concrete(rho) and not float(rho) > 0:
+    if is_concrete(rho) and not float(rho) > 0:
         raise ValueError(f"rho must be positive, got {rho}")
     structure = CompensatorStructure(tuple(obs_indices))
     A_aug, B_aug, C_aug = structure.augment(A, B, C)

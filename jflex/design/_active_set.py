@@ -1,6 +1,6 @@
 """The active-set phase: trust-region Newton on the face of the active spectral constraints.
 
-The interior point of `jflex._optimise` ends near a KKT point of
+The interior point of `jflex.design` ends near a KKT point of
 
     minimise J(G)  s.t.  c_m(G) = alpha(A_c) + margin <= 0,
                          c_f(G) = (max |lambda(A_c)| - bound) / bound <= 0,
@@ -18,11 +18,11 @@ by trust-region Newton steps in the face's tangent space, in coordinates
 relative to G (G' = G o (1 + x)):
 
 - the Hessian is that of the Lagrangian, J's closed form
-  (`jflex._ltr_derivatives.derivatives`) plus nu_i times the second
+  (`jflex.design.derivatives`) plus nu_i times the second
   derivatives of the active eigenvalues (second-order perturbation theory of a
   simple eigenvalue in the closed loop's eigen basis, the same
   eigendecomposition as J's), with the least-squares multipliers nu;
-- the step is the exact trust-region step (`jflex._trust_region`) of the
+- the step is the exact trust-region step (`jflex.linalg`) of the
   reduced model Z^T (.) Z, Z an orthonormal basis of the null space of the
   constraints' Jacobian;
 - each trial point is projected back onto the face by least-norm Newton steps
@@ -54,9 +54,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Complex, Float
 
-from ._compensator import LTRProblem, _check_gain, closed_loop
+from ..linalg import trust_region_step
+from ._ltr import LTRProblem, _check_gain, closed_loop
 from ._ltr_derivatives import EigenFactor, derivatives, eigen_factor
-from ._trust_region import trust_region_step
 
 #: The constraints the phase can hold as equalities, in their fixed order: the margin on the rightmost
 #: eigenvalue, or on the rightmost pair as a cluster (`PAIR_CONSTRAINTS`), and the pole-magnitude bound
@@ -415,7 +415,7 @@ class _FaceState(eqx.Module):
     stalled: Array
 
 
-#: The face stationarity at which `face_newton` stops (a tenth of `jflex._optimise.KKT_TOLERANCE`).
+#: The face stationarity at which `face_newton` stops (a tenth of `jflex.design.KKT_TOLERANCE`).
 FACE_TOLERANCE = 1e-7
 
 #: The trust radius (relative coordinates) of the first step, and below which the region has collapsed.

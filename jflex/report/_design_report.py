@@ -15,23 +15,22 @@ import time
 
 import numpy as np
 
-from . import _paper
-from ._compensator import CompensatorStructure, ltr_problem
-from ._fast import paper_fast_subsystem
-from ._lqr_design import full_state_design
-from ._optimise import (
+from ..design import (
     DEFAULT_STARTS,
-    design_compensator,
-    moerder_calise,
-    moerder_calise_fixed_point_test,
-    stabilising_start,
-)
-from ._robustness import (
+    CompensatorStructure,
     closed_loop_plant_modes,
+    design_compensator,
+    full_state_design,
+    ltr_problem,
     margins_from_sigma,
     min_sigma_over_frequency,
+    moerder_calise,
+    moerder_calise_fixed_point_test,
     return_difference_sigma,
+    stabilising_start,
 )
+from ..model import paper as _paper
+from ..model import paper_fast_subsystem
 
 #: The canonical problem of issue 5 (margin 0.01 in the fast time scale, rho = 1e-6).
 CANONICAL = dict(rho=_paper.COMPENSATOR_RHO, margin=0.01)

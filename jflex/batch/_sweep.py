@@ -11,8 +11,8 @@ singular value of the return difference I + L(jw) with the loop broken at the
 plant input (Fig. 2), its frequency, and the guaranteed gain and phase margins.
 
 Every grid is one vmapped computation, sharded over all JAX devices by
-`jflex._batch.batch_map`; with ``out_dir`` it runs chunk by chunk through
-`jflex._batch.run_chunked` and a rerun resumes from the finished chunks.
+`jflex.batch.batch_map`; with ``out_dir`` it runs chunk by chunk through
+`jflex.batch.run_chunked` and a rerun resumes from the finished chunks.
 
 Time scales. The design lives in the fast time scale tau = t / sqrt(mu0) of the
 arm it was designed for (perturbation parameter mu0). An arm with other data has
@@ -26,8 +26,6 @@ design's tau).
 
 from __future__ import annotations
 
-import csv
-import os
 from typing import Any
 
 import equinox as eqx
@@ -36,14 +34,22 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Complex, Float
 
-from ._batch import batch_map, run_chunked
-from ._compensator import CompensatorStructure
-from ._dynamics import ArmModel, arm_model
-from ._fast import FastSubsystem, fast_subsystem_from_primed
-from ._params import ArmParams
-from ._report import write_csv
-from ._robustness import _loop_state_space, margins_from_sigma, min_sigma_over_frequency
-from ._timescale import fast_subsystem, two_time_scale
+from ..design import (
+    CompensatorStructure,
+    loop_state_space,
+    margins_from_sigma,
+    min_sigma_over_frequency,
+)
+from ..model import (
+    ArmModel,
+    ArmParams,
+    FastSubsystem,
+    arm_model,
+    fast_subsystem,
+    fast_subsystem_from_primed,
+    two_time_scale,
+)
+from ._sharding import batch_map, run_chunked
 
 #: Default frequency grid (rad per unit tau) for the minimum singular value; refined locally by golden section.
 DEFAULT_FREQUENCIES = np.logspace(-2, 3, 241)
@@ -51,7 +57,7 @@ DEFAULT_FREQUENCIES = np.logspace(-2, 3, 241)
 REFINE_STEPS = 40
 _GOLDEN = 0.5 * (np.sqrt(5.0) - 1.0)
 #: Guards of the modal evaluation of sigma_min (`_ModalSensitivity`). A point is recomputed by direct
-#: solves (`jflex._robustness.min_sigma_over_frequency`) if ||V||_F ||V^-1||_F of the closed loop's
+#: solves (`jflex.design.min_sigma_over_frequency`) if ||V||_F ||V^-1||_F of the closed loop's
 #: eigenvectors exceeds MODAL_CONDITION_MAX (rounding amplified beyond ~1e-10), if V^-1 V differs from I by
 #: more than MODAL_BIORTHOGONALITY_MAX, or if the modal and the direct value at the minimising frequency
 #: differ by more than MODAL_CHECK_RTOL (relative).
@@ -334,10 +340,10 @@ def _golden_refine(f, lo, hi, steps: int = REFINE_STEPS):
 
 
 def _loop_matrices(plant: FastSubsystem, controller: Controller):
-    """(A_L, B_L, C_L) of L(s) = C_L (sI - A_L)^-1 B_L, the loop broken at the plant input (`jflex._robustness`)."""
+    """(A_L, B_L, C_L) of L(s) = C_L (sI - A_L)^-1 B_L, the loop broken at the plant input (`jflex.design`)."""
     if isinstance(controller, FullStateController):
-        return _loop_state_space(plant, controller.K)
-    return _loop_state_space(plant, controller.structure.split(controller.G), controller.structure)
+        return loop_state_space(plant, controller.K)
+    return loop_state_space(plant, controller.structure.split(controller.G), controller.structure)
 
 
 def _small_solve(M, rhs):
@@ -367,7 +373,7 @@ def _small_solve(M, rhs):
 def _smallest_singular_value(loop, omega) -> Float[Array, ""]:
     """sigma_min(I + L(j omega)) for the loop matrices of `_loop_matrices`, by a direct solve.
 
-    The same quantity as the last column of `jflex._robustness.return_difference_sigma`
+    The same quantity as the last column of `jflex.design.return_difference_sigma`
     (tests check the equality); for two inputs the SVD of T = I + L is replaced by
     sigma_min = |det T| / sigma_max(T) (`_sigma_max_2x2`). The sweep uses it once per
     point, to check the modal evaluation at the minimising frequency.
@@ -446,7 +452,7 @@ def _sigma_min_over_frequency(modal: _ModalSensitivity, loop, log_omegas):
     Grid and refinement use the modal evaluation; the value at the minimising
     frequency is then recomputed by a direct solve (`_smallest_singular_value`), and
     the relative difference between the two is returned as the modal check.
-    (`jflex._robustness.min_sigma_over_frequency` does the same eagerly with direct solves.)
+    (`jflex.design.min_sigma_over_frequency` does the same eagerly with direct solves.)
 
     Returns:
         (sigma_min, frequency, modal_check).
@@ -688,84 +694,6 @@ def _result(out: dict, kind: str, **coords) -> SweepResult:
     return SweepResult(**coords, **fields, design=kind)
 
 
-# --------------------------------------------------------------------------- writers
-
-
-def write_sweep_csv(path: str, results: list[SweepResult]) -> str:
-    """Write one row per (grid point, design) with the columns `SWEEP_CSV_COLUMNS` (atomically; floats as repr)."""
-    rows = [{k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()}
-            for result in results for row in result.rows()]
-    return write_csv(path, rows, list(SWEEP_CSV_COLUMNS))
-
-
-def read_sweep_csv(path: str) -> dict[str, dict[str, np.ndarray]]:
-    """Read a `write_sweep_csv` file back: {design: {column: array}}."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    out: dict[str, dict[str, list]] = {}
-    for row in rows:
-        d = out.setdefault(row["design"], {k: [] for k in SWEEP_CSV_COLUMNS if k != "design"})
-        for k in d:
-            d[k].append(row[k] == "True" if k == "stable" else float(row[k]))
-    return {name: {k: np.asarray(v) for k, v in cols.items()} for name, cols in out.items()}
-
-
-def _unstable_spans(q2, stable):
-    """Contiguous [start, end] intervals of q2 (sorted) where stable is False, widened by half a grid step."""
-    order = np.argsort(q2)
-    q, s = np.asarray(q2)[order], np.asarray(stable)[order]
-    step = np.min(np.diff(q)) / 2 if q.size > 1 else 0.01
-    spans, start = [], None
-    for i, ok in enumerate(s):
-        if not ok and start is None:
-            start = q[i]
-        if start is not None and (ok or i == q.size - 1):
-            end = q[i - 1] if ok else q[i]
-            spans.append((start - step, end + step))
-            start = None
-    return spans
-
-
-def plot_sweep(path: str, results: dict[str, SweepResult], *, title: str | None = None) -> str:
-    """Damping, sigma_min and spectral abscissa against q2 for several designs; unstable regions shaded.
-
-    Arguments:
-        path: the PNG file to write.
-        results: {label: SweepResult over a q2 grid}.
-        title: optional figure title.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for k, (label, res) in enumerate(results.items()):
-        colour = colours[k % len(colours)]
-        q = np.degrees(np.asarray(res.q2).ravel())
-        order = np.argsort(q)
-        for ax, field in zip(axes, ("min_damping", "sigma_min", "spectral_abscissa")):
-            ax.plot(q[order], np.asarray(getattr(res, field)).ravel()[order], color=colour, label=label)
-        for lo, hi in _unstable_spans(q, np.asarray(res.stable).ravel()):
-            for ax in axes:
-                ax.axvspan(lo, hi, color=colour, alpha=0.15, lw=0)
-    axes[0].set_ylabel("min plant-mode damping ratio")
-    axes[1].set_ylabel(r"min$_\omega\ \sigma_{min}(I + L(j\omega))$")
-    axes[2].set_ylabel("spectral abscissa (1/tau)")
-    axes[2].axhline(0.0, color="k", lw=0.8)
-    axes[1].axhline(1.0, color="k", lw=0.5, ls=":")
-    axes[2].set_xlabel("q2 (deg)")
-    axes[0].legend(loc="best", fontsize="small")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-    axes[0].set_title(title or "Fixed q2 = 0 designs over q2 (shaded: closed loop unstable)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 # --------------------------------------------------------------------------- the sweep study / CLI body
 
 
@@ -782,15 +710,13 @@ def nominal_designs(params: ArmParams | None = None, *, obs_indices=None, progre
     """The q2 = 0 designs of the model's own fast subsystem.
 
     The full-state LQR with the paper's weights (eq. 15) and the canonical
-    compensator: `jflex._optimise.design_compensator` with its defaults on the
+    compensator: `jflex.design.design_compensator` with its defaults on the
     LTR problem (rho = 1e-6) of that plant and that LQR gain.
 
     Returns:
         {"full_state": FullStateDesign, "compensator": CompensatorDesign}.
     """
-    from ._compensator import ltr_problem
-    from ._lqr_design import full_state_design
-    from ._optimise import design_compensator
+    from ..design import design_compensator, full_state_design, ltr_problem
 
     params = ArmParams.paper_mu() if params is None else params
     plant = fast_subsystem(params, 0.0)
@@ -805,88 +731,3 @@ def nominal_designs(params: ArmParams | None = None, *, obs_indices=None, progre
     return {"full_state": lqr_design, "compensator": compensator}
 
 
-def sweep_command(
-    out_dir: str,
-    n_q2: int = 361,
-    quick: bool = False,
-    progress: bool = True,
-    *,
-    params: ArmParams | None = None,
-    designs: dict | None = None,
-    chunk_size: int = 64,
-) -> dict:
-    """The body of ``jflex sweep --out DIR``: the q2 = 0 designs swept over q2 in [-pi, pi].
-
-    Writes ``DIR/sweep_q2.csv`` (one row per (q2, design), columns
-    `SWEEP_CSV_COLUMNS`), ``DIR/sweep_q2.png`` (damping, sigma_min and spectral
-    abscissa against q2, unstable regions shaded) and ``DIR/sweep_q2.txt`` (a
-    summary). The sweeps run chunk by chunk under ``DIR/chunks`` and resume.
-
-    Arguments:
-        out_dir: the output folder (created).
-        n_q2: odd number of q2 values (q2 = 0 among them).
-        quick: 61 values of q2 instead of n_q2 (a smoke run).
-        progress: print progress.
-        params: the arm (default `ArmParams.paper_mu()`).
-        designs: {"full_state": ..., "compensator": ...} to sweep instead of
-            designing them (`nominal_designs`), e.g. a cached compensator.
-        chunk_size: q2 values per resumable chunk.
-
-    Returns:
-        dict with the paths ``csv``, ``plot``, ``summary`` and the `SweepResult`s.
-    """
-    os.makedirs(out_dir, exist_ok=True)
-    params = ArmParams.paper_mu() if params is None else params
-    if quick:
-        n_q2 = min(n_q2, 61)
-    grid = q2_grid_with_zero(n_q2)
-    designs = nominal_designs(params, progress=progress) if designs is None else designs
-    results = {}
-    for name in ("full_state", "compensator"):
-        if name not in designs:
-            continue
-        if progress:
-            print(f"sweeping the {name} design over {grid.size} values of q2", flush=True)
-        results[name] = sweep(params, grid, designs[name], out_dir=os.path.join(out_dir, "chunks"), chunk_size=chunk_size,
-                              progress=progress)
-    csv_path = write_sweep_csv(os.path.join(out_dir, "sweep_q2.csv"), list(results.values()))
-    plot_path = plot_sweep(os.path.join(out_dir, "sweep_q2.png"), results)
-    lines = [summarise_sweep(name, res) for name, res in results.items()]
-    summary_path = os.path.join(out_dir, "sweep_q2.txt")
-    with open(summary_path, "w") as f:
-        f.write("\n".join(lines) + "\n")
-    if progress:
-        print("\n".join(lines))
-    return {"csv": csv_path, "plot": plot_path, "summary": summary_path, "results": results}
-
-
-def summarise_sweep(name: str, res: SweepResult) -> str:
-    """A few lines: where the design is stable, and its worst damping and sigma_min over the stable q2."""
-    q = np.degrees(np.asarray(res.q2).ravel())
-    stable = np.asarray(res.stable).ravel()
-    i0 = int(np.argmin(np.abs(q)))
-    parts = [f"{name}: at q2 = 0 min damping {float(res.min_damping.ravel()[i0]):.3f}, "
-             f"sigma_min {float(res.sigma_min.ravel()[i0]):.3f} at {float(res.sigma_min_frequency.ravel()[i0]):.3g} rad/tau"]
-    # The connected stable interval around q2 = 0.
-    lo = hi = i0
-    order = np.argsort(q)
-    qs, ss = q[order], stable[order]
-    j0 = int(np.searchsorted(qs, q[i0]))
-    if ss[j0]:
-        lo = hi = j0
-        while lo > 0 and ss[lo - 1]:
-            lo -= 1
-        while hi < qs.size - 1 and ss[hi + 1]:
-            hi += 1
-        parts.append(f"  stable for q2 in [{qs[lo]:.1f}, {qs[hi]:.1f}] deg around 0; "
-                     f"{int((~stable).sum())} of {stable.size} grid points unstable")
-    else:
-        parts.append("  unstable at q2 = 0")
-    if stable.any():
-        sig = np.asarray(res.sigma_min).ravel()
-        dmp = np.asarray(res.min_damping).ravel()
-        k = int(np.argmin(np.where(stable, sig, np.inf)))
-        m = int(np.argmin(np.where(stable, dmp, np.inf)))
-        parts.append(f"  over the stable points: smallest sigma_min {sig[k]:.3f} at q2 = {q[k]:.1f} deg, "
-                     f"smallest damping {dmp[m]:.3f} at q2 = {q[m]:.1f} deg")
-    return "\n".join(parts)

@@ -31,20 +31,20 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from . import _paper
-from ._control import AbstractController
-from ._dynamics import (
+from ..control import AbstractController
+from ..model import (
     N_COORDINATES,
     N_JOINTS,
     ArmModel,
-    _accelerations,
-    _points,
+    ArmParams,
+    accelerations,
     arm_model,
     elastic_energy,
     energy,
+    tip_position,
 )
+from ..model import paper as _paper
 from ._merson import Merson
-from ._params import ArmParams
 
 _STATE = 2 * N_COORDINATES
 
@@ -112,7 +112,7 @@ class SimulationResult(eqx.Module):
 def _vector_field(t, y, args):
     model, u = args
     theta, theta_dot = y[:N_COORDINATES], y[N_COORDINATES:_STATE]
-    acc = _accelerations(model, theta, theta_dot, u)
+    acc = accelerations(model, theta, theta_dot, u)
     return jnp.concatenate([theta_dot, acc, (u @ theta_dot[:N_JOINTS])[None]])
 
 
@@ -272,8 +272,8 @@ def _simulate(params, controller, theta0, theta_dot0, dt, n_intervals, save_ever
     ys = jnp.concatenate([ys, y_end[None]])
     signals = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), signals, last)
     theta, theta_dot = ys[:, :N_COORDINATES], ys[:, N_COORDINATES:_STATE]
-    tip = jax.vmap(lambda th: _points(model, th)[3])(theta)
-    rigid_tip = jax.vmap(lambda th: _points(model, th.at[N_JOINTS:].set(0.0))[3])(theta)
+    tip = jax.vmap(lambda th: tip_position(model, th))(theta)
+    rigid_tip = jax.vmap(lambda th: tip_position(model, th.at[N_JOINTS:].set(0.0)))(theta)
     q_d = jax.vmap(lambda t: _reference_q(controller, t))(ts)
     return SimulationResult(
         ts=ts,
@@ -332,7 +332,7 @@ class LinearisedLoop(NamedTuple):
 def _loop_matrices(model, law, t, x, w, dt):
     def plant(x, u):
         theta, theta_dot = x[:N_COORDINATES], x[N_COORDINATES:]
-        return jnp.concatenate([theta_dot, _accelerations(model, theta, theta_dot, u)])
+        return jnp.concatenate([theta_dot, accelerations(model, theta, theta_dot, u)])
 
     def control(x, w):
         return law.output(model, t, x[:N_COORDINATES], x[N_COORDINATES:], w).u
@@ -502,7 +502,7 @@ def simulation_metrics(result: SimulationResult, manoeuvre_time: float = _paper.
         raise ValueError(f"the run ends at {ts[-1]} s, before the manoeuvre time {manoeuvre_time} s")
     q_d = np.asarray(result.q_d)
     if target is None:
-        from ._dynamics import rigid_tip_position
+        from ..model import rigid_tip_position
 
         target = np.asarray(rigid_tip_position(result.model, jnp.asarray(q_d[-1])))
     tip_y = np.asarray(result.tip)[:, 1]

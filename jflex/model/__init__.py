@@ -1,0 +1,33 @@
+"""The arm: parameters, clamped modes, dynamics of eq. (1), the two time scales (eq. 4-10, 14, 16), the fast subsystem, the paper's printed numbers (`paper`)."""
+
+from . import _paper as paper
+from ._dynamics import N_COORDINATES as N_COORDINATES
+from ._dynamics import N_DEFLECTIONS as N_DEFLECTIONS
+from ._dynamics import N_JOINTS as N_JOINTS
+from ._dynamics import ArmModel as ArmModel
+from ._dynamics import DynamicsTerms as DynamicsTerms
+from ._dynamics import InertiaIntegrals as InertiaIntegrals
+from ._dynamics import accelerations as accelerations
+from ._dynamics import arm_model as arm_model
+from ._dynamics import dynamics_terms as dynamics_terms
+from ._dynamics import elastic_energy as elastic_energy
+from ._dynamics import energy as energy
+from ._dynamics import joint2_position as joint2_position
+from ._dynamics import mass_matrix as mass_matrix
+from ._dynamics import nonlinear_forces as nonlinear_forces
+from ._dynamics import rigid_tip_position as rigid_tip_position
+from ._dynamics import tip_position as tip_position
+from ._fast import FastSubsystem as FastSubsystem
+from ._fast import fast_subsystem_from_primed as fast_subsystem_from_primed
+from ._fast import paper_fast_subsystem as paper_fast_subsystem
+from ._modes import N_MODES as N_MODES
+from ._modes import ClampedModes as ClampedModes
+from ._modes import characteristic_function as characteristic_function
+from ._modes import characteristic_roots as characteristic_roots
+from ._modes import clamped_modes as clamped_modes
+from ._modes import quadrature as quadrature
+from ._params import ArmParams as ArmParams
+from ._timescale import TwoTimeScale as TwoTimeScale
+from ._timescale import fast_subsystem as fast_subsystem
+from ._timescale import quasi_steady_elastic_forces as quasi_steady_elastic_forces
+from ._timescale import two_time_scale as two_time_scale

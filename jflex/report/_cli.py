@@ -1,0 +1,75 @@
+"""The ``jflex`` command line: ``jflex reproduce --out DIR`` (the main job), ``jflex sweep --out DIR``."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def _reproduce(args) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from . import _model_report as _report
+
+    start = time.perf_counter()
+    sections: dict = {}
+    parts: list[str] = []
+    print("jflex reproduce: model (Section 2) ...", flush=True)
+    sections["model"] = _report.model_section()
+    parts.append(_report.model_markdown(sections["model"]))
+
+    from . import _design_report, _sim_report
+
+    print("jflex reproduce: fast design on the printed matrices (Section 3-4, Fig. 2) ...", flush=True)
+    t0 = time.perf_counter()
+    sections["paper_fast_design"] = _design_report.paper_fast_design_section(quick=args.quick)
+    _design_report.write_fig2(args.out, sections["paper_fast_design"])
+    parts.append(_report.design_markdown(sections["paper_fast_design"]))
+    print(f"  done in {time.perf_counter() - t0:.1f} s", flush=True)
+
+    print("jflex reproduce: closed-loop simulations (Section 4, Fig. 3-8) ...", flush=True)
+    t0 = time.perf_counter()
+    sections["simulation"] = _sim_report.simulation_section(
+        args.out, quick=args.quick, progress=not args.no_progress
+    )
+    parts.append(_sim_report.simulation_markdown(sections["simulation"]))
+    print(f"  done in {time.perf_counter() - t0:.1f} s", flush=True)
+
+    sections["wall_time_s"] = time.perf_counter() - start
+    json_path, md_path = _report.write_report(args.out, sections, parts)
+    print(f"wrote {json_path} and {md_path} in {sections['wall_time_s']:.1f} s")
+    return 0
+
+
+def _sweep(args) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from ._sweep_report import sweep_command
+
+    start = time.perf_counter()
+    out = sweep_command(args.out, n_q2=args.n_q2, quick=args.quick, progress=not args.no_progress)
+    print(f"wrote {out['csv']}, {out['plot']} and {out['summary']} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``jflex`` console script."""
+    parser = argparse.ArgumentParser(prog="jflex", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    rep = sub.add_parser("reproduce", help="reproduce the paper: report.json, report.md and the figures")
+    rep.add_argument("--out", required=True, help="output folder")
+    rep.add_argument("--quick", action="store_true", help="reduced run for smoke use")
+    rep.add_argument("--no-progress", action="store_true", help="no progress bars")
+    rep.set_defaults(func=_reproduce)
+    sw = sub.add_parser("sweep", help="robustness sweep of the q2 = 0 fast designs over q2 in [-pi, pi]")
+    sw.add_argument("--out", required=True, help="output folder (sweep_q2.csv, plots; reruns resume)")
+    sw.add_argument("--n-q2", type=int, default=361, help="number of q2 values (odd, so that q2 = 0 is one)")
+    sw.add_argument("--quick", action="store_true", help="61 values of q2 (smoke run)")
+    sw.add_argument("--no-progress", action="store_true", help="no progress output")
+    sw.set_defaults(func=_sweep)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
