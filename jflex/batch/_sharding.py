@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -123,9 +124,57 @@ def fingerprint(*objects) -> str:
     return h.hexdigest()[:16]
 
 
-def _save_npz_atomic(path: str, arrays: dict[str, np.ndarray]) -> None:
+#: Key of the metadata entry in a chunk file (a JSON string; see `run_chunked`).
+CHUNK_META_KEY = "__chunk_meta__"
+
+
+def _checksum(arrays: dict[str, np.ndarray]) -> str:
+    """SHA-256 of a chunk's arrays (names, dtypes, shapes and bytes, in name order)."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        arr = np.ascontiguousarray(arrays[name])
+        h.update(name.encode() + str(arr.dtype).encode() + str(arr.shape).encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def _save_chunk(path: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
+    """Write a chunk and its metadata (with the checksum of its arrays) atomically."""
+    meta = dict(meta, checksum=_checksum(arrays))
     tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
+    np.savez(tmp, **arrays, **{CHUNK_META_KEY: np.asarray(json.dumps(meta, sort_keys=True))})
+    os.replace(tmp, path)
+
+
+def _load_chunk(path: str, meta: dict) -> tuple[dict[str, np.ndarray] | None, str]:
+    """A chunk's arrays if the file is readable and belongs to this run at this place, else (None, why)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except Exception as exc:  # truncated, zero-byte or garbage files fail in several ways inside numpy/zipfile
+        return None, f"unreadable ({type(exc).__name__}: {exc})"
+    stored = arrays.pop(CHUNK_META_KEY, None)
+    if stored is None:
+        return None, "no metadata (written by another version, or not a chunk)"
+    try:
+        stored = json.loads(str(stored))
+    except ValueError:
+        return None, "unreadable metadata"
+    for key, value in meta.items():
+        if stored.get(key) != value:
+            return None, f"its {key} is {stored.get(key)!r}, this run's {value!r}"
+    rows = {v.shape[0] if v.ndim else None for v in arrays.values()}
+    if rows != {meta["hi"] - meta["lo"]}:
+        return None, f"it holds {sorted(map(str, rows))} rows, the index range [{meta['lo']}, {meta['hi']}) needs {meta['hi'] - meta['lo']}"
+    if stored.get("checksum") != _checksum(arrays):
+        return None, "its checksum does not match its contents (modified or corrupted)"
+    return arrays, ""
+
+
+def _write_manifest(path: str, manifest: dict) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(manifest, f)
     os.replace(tmp, path)
 
 
@@ -142,6 +191,15 @@ def run_chunked(
 ):
     """`batch_map` chunk by chunk, saving each finished chunk so that a rerun resumes.
 
+    Every chunk file carries its run's fingerprint (of the inputs, ``static``,
+    the chunk size and ``fn``), its index range, row count, chunk size and a
+    SHA-256 checksum of its arrays. A rerun loads a chunk only if all of them
+    match; a chunk that is unreadable (truncated, empty, garbage), belongs to
+    another run or another place in this one (copied over, another chunk size),
+    or whose contents changed, is recomputed with a `RuntimeWarning` naming the
+    file. A manifest that is unreadable is rewritten with a warning (the chunks
+    verify themselves).
+
     Arguments:
         fn: as in `batch_map`; its output must be a flat dict of arrays.
         batched: pytree of arrays with a leading batch axis.
@@ -157,7 +215,7 @@ def run_chunked(
         were computed in this call (the others were loaded from disk).
 
     Raises:
-        ValueError: if out_dir holds chunks of a run with different inputs.
+        ValueError: if out_dir holds the manifest of a run with different inputs.
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
@@ -166,35 +224,45 @@ def run_chunked(
     fp = fingerprint(batched, static, chunk_size, getattr(fn, "__qualname__", repr(fn)))
     manifest_path = os.path.join(out_dir, f"{tag}_manifest.json")
     n_chunks = -(-size // chunk_size)
+    manifest = {"fingerprint": fp, "size": size, "chunk_size": chunk_size, "n_chunks": n_chunks}
     if os.path.exists(manifest_path):
-        with open(manifest_path) as f:
-            manifest = json.load(f)
-        if manifest.get("fingerprint") != fp:
-            raise ValueError(
-                f"{out_dir} holds chunks of another run ({tag}: fingerprint {manifest.get('fingerprint')}, "
-                f"this run {fp}); use another folder or delete it"
-            )
+        try:
+            with open(manifest_path) as f:
+                found = json.load(f)
+            if not isinstance(found, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as exc:
+            warnings.warn(f"{manifest_path} is unreadable ({exc}); rewriting it (each chunk is verified on its own)",
+                          RuntimeWarning, stacklevel=2)
+            _write_manifest(manifest_path, manifest)
+        else:
+            if found.get("fingerprint") != fp:
+                raise ValueError(
+                    f"{out_dir} holds chunks of another run ({tag}: fingerprint {found.get('fingerprint')}, "
+                    f"this run {fp}); use another folder or delete it"
+                )
     else:
-        tmp = manifest_path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"fingerprint": fp, "size": size, "chunk_size": chunk_size, "n_chunks": n_chunks}, f)
-        os.replace(tmp, manifest_path)
+        _write_manifest(manifest_path, manifest)
     results, computed = [], 0
     for i in range(n_chunks):
         path = os.path.join(out_dir, f"{tag}_chunk{i:05d}.npz")
+        lo, hi = i * chunk_size, min(size, (i + 1) * chunk_size)
+        meta = {"fingerprint": fp, "index": i, "lo": lo, "hi": hi, "chunk_size": chunk_size}
+        out = None
         if os.path.exists(path):
-            with np.load(path) as data:
-                results.append({k: data[k] for k in data.files})
-        else:
-            lo, hi = i * chunk_size, min(size, (i + 1) * chunk_size)
+            out, why = _load_chunk(path, meta)
+            if out is None:
+                warnings.warn(f"chunk file {path} is not this run's chunk {i}: {why}; recomputing it",
+                              RuntimeWarning, stacklevel=2)
+        if out is None:
             chunk = jax.tree_util.tree_map(lambda x: np.asarray(x)[lo:hi], batched)
             out = batch_map(fn, chunk, static=static, devices=devices, pad_to=chunk_size)
             if not isinstance(out, dict):
                 raise TypeError("run_chunked needs fn to return a flat dict of arrays")
             out = {k: np.asarray(v) for k, v in out.items()}
-            _save_npz_atomic(path, out)
-            results.append(out)
+            _save_chunk(path, out, meta)
             computed += 1
+        results.append(out)
         if progress is not None:
             progress(i + 1, n_chunks)
     merged = {k: np.concatenate([r[k] for r in results]) for k in results[0]}

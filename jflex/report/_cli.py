@@ -8,6 +8,31 @@ import sys
 import time
 
 
+def check_output_folder(path: str) -> str:
+    """Create ``path`` (with its parents) and check that files can be written there, before any computation.
+
+    Arguments:
+        path: the output folder.
+
+    Returns:
+        The path.
+
+    Raises:
+        ValueError: ``path`` is an existing file, or cannot be created or written to (the message names it).
+    """
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"--out {path!r} is an existing file, not a folder")
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".jflex-write-test-{os.getpid()}")
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as exc:
+        raise ValueError(f"--out {path!r} cannot be written to: {exc.strerror or exc}") from None
+    return path
+
+
 def _reproduce(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
     from . import _model_report as _report
@@ -68,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     sw.add_argument("--no-progress", action="store_true", help="no progress output")
     sw.set_defaults(func=_sweep)
     args = parser.parse_args(argv)
+    if args.command == "sweep" and (args.n_q2 < 3 or args.n_q2 % 2 == 0):
+        parser.error(f"--n-q2 must be odd and >= 3 (so that q2 = 0 is on the grid), got {args.n_q2}")
+    try:
+        check_output_folder(args.out)
+    except ValueError as exc:
+        parser.error(str(exc))
     return args.func(args)
 
 
