@@ -30,7 +30,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..linalg import solve_lyapunov
-from ..validation import is_concrete
+from ..validation import as_matrix, as_square, check_option, is_concrete
 
 
 class CompensatorStructure(eqx.Module):
@@ -136,14 +136,12 @@ class CompensatorStructure(eqx.Module):
 
 
 def _check_plant(A, B, C):
-    A = jnp.asarray(A, dtype=jnp.float64)
-    B = jnp.asarray(B, dtype=jnp.float64)
-    C = jnp.asarray(C, dtype=jnp.float64)
-    if A.ndim != 2 or A.shape[0] != A.shape[1]:
-        raise ValueError(f"A must be square, got shape {A.shape}")
-    if B.ndim != 2 or B.shape[0] != A.shape[0]:
+    A = as_square("A", A)
+    B = as_matrix("B", B)
+    C = as_matrix("C", C)
+    if B.shape[0] != A.shape[0]:
         raise ValueError(f"B must have {A.shape[0]} rows like A, got shape {B.shape}")
-    if C.ndim != 2 or C.shape[1] != A.shape[0]:
+    if C.shape[1] != A.shape[0]:
         raise ValueError(f"C must have {A.shape[0]} columns like A, got shape {C.shape}")
     return A, B, C
 
@@ -201,11 +199,11 @@ def ltr_problem(
         The `LTRProblem` pytree.
     """
     A, B, C = _check_plant(A, B, C)
-    K_full = jnp.asarray(K_full, dtype=jnp.float64)
+    K_full = as_matrix("K_full", K_full)
     if K_full.shape != (B.shape[1], A.shape[0]):
         raise ValueError(f"K_full must be ({B.shape[1]}, {A.shape[0]}) for B {B.shape}, got {K_full.shape}")
-    if is_concrete(rho) and not float(rho) > 0:
-        raise ValueError(f"rho must be positive, got {rho}")
+    if is_concrete(rho):
+        check_option("rho", rho, lower=0.0, strict_lower=True)
     structure = CompensatorStructure(tuple(obs_indices))
     A_aug, B_aug, C_aug = structure.augment(A, B, C)
     H0 = structure.H0()

@@ -44,8 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ..validation import as_square, is_concrete
-from ._spectral import is_stable, spectral_abscissa
+from ..validation import as_square, check_finite, is_concrete
+from ._spectral import is_stable
 
 _LYAPUNOV_METHODS = ("kron", "sign")
 _SIGN_MAX_ITERATIONS = 100
@@ -172,7 +172,8 @@ def solve_lyapunov(
     - concrete (non-traced) A that is not stable raises ``ValueError`` naming its
       spectral abscissa, before any solve;
     - under ``jit`` / ``vmap`` / ``grad`` the check is an ``equinox.error_if`` on
-      the result: a runtime error with the same message, never a silent NaN.
+      the result: a runtime error with the same message, never a silent NaN;
+    - non-finite A or Q raise ``ValueError`` (concrete) or a runtime error (traced).
 
     With ``check=False`` no stability test is made (and no eigenvalues are
     computed): the solution of the linear equation is returned whatever the
@@ -205,6 +206,8 @@ def solve_lyapunov(
                 f"solve_lyapunov: A is not stable (spectral abscissa {abscissa:.6g} >= 0); "
                 "pass check=False to solve the linear equation anyway"
             )
+    if check:
+        A, Q = check_finite("A", A), check_finite("Q", Q)
     X = _solve_lyapunov_unchecked(A, Q, method)
     if check and not is_concrete(A):
         X = eqx.error_if(

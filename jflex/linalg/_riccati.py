@@ -12,11 +12,12 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..validation import as_matrix, as_square, is_concrete
 from ._lyapunov import _SIGN_MAX_ITERATIONS, _solve_lyapunov_unchecked
-from ._spectral import is_stable, spectral_abscissa
+from ._spectral import is_stable
 
 #: Relative CARE residual above which ``solve_care(check=True)`` reports failure.
 CARE_RESIDUAL_TOLERANCE = 1e-8
@@ -128,6 +129,18 @@ def _check_care_shapes(A, B, Q, R):
         raise ValueError(f"Q must have the shape of A {A.shape}, got {Q.shape}")
     if R.shape != (B.shape[1], B.shape[1]):
         raise ValueError(f"R must be ({B.shape[1]}, {B.shape[1]}) to match B {B.shape}, got {R.shape}")
+    if is_concrete(Q, R):
+        # The LQR weights: R symmetric positive definite, Q symmetric positive semi-definite
+        # (an indefinite weight gives a Riccati solution that is no cost, or none at all).
+        for name, W, strict in (("R", R, True), ("Q", Q, False)):
+            W = np.asarray(W)
+            scale = max(1.0, float(np.max(np.abs(W)))) if W.size else 1.0
+            if not np.allclose(W, W.T, rtol=0.0, atol=1e-12 * scale):
+                raise ValueError(f"{name} must be symmetric, got an asymmetry of {float(np.max(np.abs(W - W.T))):.3g}")
+            smallest = float(np.min(np.linalg.eigvalsh(W)))
+            if (smallest <= 0.0) if strict else (smallest < -1e-12 * scale):
+                kind = "positive definite" if strict else "positive semi-definite"
+                raise ValueError(f"{name} must be {kind}, got smallest eigenvalue {smallest:.6g}")
     return A, B, Q, R
 
 
@@ -175,7 +188,9 @@ def solve_care(
     residual = riccati_residual(A, B, Q, R, P)
     A_cl = A - B @ jnp.linalg.solve(R, B.T) @ P
     if is_concrete(A, B, Q, R):
-        abscissa = float(spectral_abscissa(A_cl))
+        A_cl = np.asarray(A_cl)
+        # A failed solve leaves NaN in P (and A_cl): report it as such, not as bad input.
+        abscissa = float(np.max(np.linalg.eigvals(A_cl).real)) if np.all(np.isfinite(A_cl)) else float("nan")
         residual = float(residual)
         if not residual < CARE_RESIDUAL_TOLERANCE or not abscissa < 0:
             raise ValueError(

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ..validation import as_square, is_concrete
+from ..validation import as_square, check_option, is_concrete
 
 
 def spectral_abscissa(A: Float[ArrayLike, "n n"]) -> Float[Array, ""]:
@@ -29,11 +29,14 @@ def is_stable(A: Float[ArrayLike, "n n"], margin: float = 0.0) -> Bool[Array, ""
 
     Arguments:
         A: square matrix, shape (n, n).
-        margin: required distance of the spectrum from the imaginary axis (>= 0).
+        margin: required distance of the spectrum from the imaginary axis (>= 0, finite;
+            ``ValueError`` otherwise).
 
     Returns:
         A boolean scalar.
     """
+    if is_concrete(margin):
+        check_option("margin", margin, lower=0.0)
     return spectral_abscissa(A) < -margin
 
 

@@ -12,26 +12,30 @@ import dataclasses
 
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float
 
-from ..validation import is_concrete
+from ..validation import as_real_array, check_range
 from . import _paper
 
 
 def _pair(value, name: str) -> Array:
-    arr = jnp.asarray(value, dtype=jnp.float64)
+    arr = as_real_array(f"ArmParams.{name}", value)
     if arr.shape != (2,):
         raise ValueError(f"ArmParams.{name} must be a pair (link 1, link 2), got shape {arr.shape}")
     return arr
 
 
 def _scalar(value, name: str) -> Array:
-    arr = jnp.asarray(value, dtype=jnp.float64)
+    arr = as_real_array(f"ArmParams.{name}", value)
     if arr.shape != ():
         raise ValueError(f"ArmParams.{name} must be a scalar, got shape {arr.shape}")
     return arr
 
+
+
+#: Fields that must be positive, and fields that may be zero (payload, gravity).
+_POSITIVE = ("link_lengths", "link_masses", "flexural_rigidities", "hub_inertias", "hub2_mass")
+_NONNEGATIVE = ("payload_mass", "payload_inertia", "gravity")
 
 
 class ArmParams(eqx.Module):
@@ -39,7 +43,9 @@ class ArmParams(eqx.Module):
 
     A frozen pytree (an ``equinox.Module``): every field is a float64 array leaf, so
     the parameters can be vmapped over (payload sweeps, EI scalings) and
-    differentiated. Validation happens at construction with concrete values.
+    differentiated. Every field is validated at construction: finite, positive (payload
+    and gravity: >= 0); concrete values raise ``ValueError``, traced ones carry an
+    ``equinox.error_if`` (a runtime error inside ``jit``/``vmap``).
 
     Attributes:
         link_lengths: (l1, l2), m.
@@ -85,32 +91,12 @@ class ArmParams(eqx.Module):
         self.payload_mass = _scalar(payload_mass, "payload_mass")
         self.payload_inertia = _scalar(payload_inertia, "payload_inertia")
         self.gravity = _scalar(gravity, "gravity")
-
-    def __check_init__(self):
-        for name in (
-            "link_lengths",
-            "link_masses",
-            "flexural_rigidities",
-            "hub_inertias",
-            "hub2_mass",
-            "payload_mass",
-            "payload_inertia",
-            "gravity",
-        ):
-            value = getattr(self, name)
-            if not is_concrete(value):
-                continue
-            arr = np.asarray(value)
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"ArmParams.{name} must be finite, got {arr}")
-            if name == "gravity":
-                if arr < 0:
-                    raise ValueError(f"ArmParams.gravity must be >= 0, got {arr}")
-            elif name in ("payload_mass", "payload_inertia"):
-                if np.any(arr < 0):
-                    raise ValueError(f"ArmParams.{name} must be >= 0, got {arr}")
-            elif np.any(arr <= 0):
-                raise ValueError(f"ArmParams.{name} must be positive, got {arr}")
+        # Ranges: concrete values raise ValueError here; traced ones (a vmapped payload sweep, say)
+        # carry an equinox.error_if, so one bad element fails the computation instead of misleading.
+        for name in _POSITIVE:
+            setattr(self, name, check_range(f"ArmParams.{name}", getattr(self, name), lower=0.0, strict_lower=True))
+        for name in _NONNEGATIVE:
+            setattr(self, name, check_range(f"ArmParams.{name}", getattr(self, name), lower=0.0))
 
     @property
     def link_densities(self) -> Float[Array, "2"]:

@@ -1,0 +1,86 @@
+"""Bad input gets a clear error that names the argument, eagerly and under jit/vmap.
+
+Each row of the tables is one bad input: the call, the error type, and a fragment of the
+message that names the argument. The good input next to it (the same call with a valid
+value) is known to work from the rest of the suite; here the point is that the bad one never
+returns a number.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jflex
+
+STABLE = np.array([[-1.0, 0.3], [0.0, -2.0]])
+EYE2 = np.eye(2)
+NAN2 = np.array([[np.nan, 0.0], [0.0, 1.0]])
+
+
+def _ltr_args():
+    plant = jflex.paper_fast_subsystem()
+    K = np.zeros((plant.B.shape[1], plant.A.shape[0]))
+    return plant, K
+
+
+EAGER_CASES = [
+    # (id, call, error type, message fragment)
+    ("lyapunov NaN Q", lambda: jflex.solve_lyapunov(STABLE, NAN2), ValueError, "Q must be finite"),
+    ("lyapunov NaN A", lambda: jflex.solve_lyapunov(NAN2, EYE2), ValueError, "A must be finite"),
+    ("lyapunov complex A", lambda: jflex.solve_lyapunov(STABLE + 1j, EYE2), TypeError, "A must be real"),
+    ("lyapunov unstable A", lambda: jflex.solve_lyapunov(-STABLE, EYE2), ValueError, "not stable"),
+    ("lqr negative R", lambda: jflex.lqr(STABLE, EYE2, EYE2, -EYE2), ValueError, "R must be positive definite"),
+    ("lqr indefinite R", lambda: jflex.lqr(STABLE, EYE2, EYE2, np.diag([1.0, -1.0])), ValueError, "R must be positive definite"),
+    ("lqr indefinite Q", lambda: jflex.lqr(STABLE, EYE2, np.diag([1.0, -1.0]), EYE2), ValueError, "Q must be positive semi-definite"),
+    ("lqr asymmetric R", lambda: jflex.lqr(STABLE, EYE2, EYE2, np.array([[1.0, 0.5], [0.0, 1.0]])), ValueError, "R must be symmetric"),
+    ("is_stable negative margin", lambda: jflex.is_stable(STABLE, margin=-1.0), ValueError, "margin must be >= 0"),
+    ("is_stable NaN margin", lambda: jflex.is_stable(STABLE, margin=float("nan")), ValueError, "margin must be finite"),
+    ("spectral_abscissa NaN", lambda: jflex.spectral_abscissa(NAN2), ValueError, "A must be finite"),
+    ("ltr_problem NaN plant", lambda: jflex.ltr_problem(np.full((8, 8), np.nan), *_ltr_args()[0][1:], _ltr_args()[1]), ValueError, "A must be finite"),
+    ("ltr_problem rho inf", lambda: jflex.ltr_problem(*_ltr_args()[0], _ltr_args()[1], rho=float("inf")), ValueError, "rho must be finite"),
+    ("ltr_problem rho 0", lambda: jflex.ltr_problem(*_ltr_args()[0], _ltr_args()[1], rho=0.0), ValueError, "rho must be positive"),
+    ("ltr_problem NaN K", lambda: jflex.ltr_problem(*_ltr_args()[0], np.full_like(_ltr_args()[1], np.nan)), ValueError, "K_full must be finite"),
+    ("ArmParams negative payload", lambda: jflex.ArmParams(payload_mass=-0.1), ValueError, "ArmParams.payload_mass must be >= 0"),
+    ("ArmParams zero EI", lambda: jflex.ArmParams(flexural_rigidities=(1.0, 0.0)), ValueError, "ArmParams.flexural_rigidities must be positive"),
+    ("ArmParams inf mass", lambda: jflex.ArmParams(hub2_mass=np.inf), ValueError, "ArmParams.hub2_mass must be finite"),
+    ("ArmParams complex length", lambda: jflex.ArmParams(link_lengths=(1.0 + 1j, 1.0)), TypeError, "ArmParams.link_lengths must be real"),
+]
+
+
+@pytest.mark.parametrize("call, error, fragment", [c[1:] for c in EAGER_CASES], ids=[c[0] for c in EAGER_CASES])
+def test_bad_input_raises_naming_the_argument(call, error, fragment):
+    with pytest.raises(error, match=fragment):
+        call()
+
+
+def test_armparams_traced_bad_value_fails_under_vmap():
+    # A vmapped payload sweep with one negative payload must fail, not give finite wrong numbers.
+    def mu_of(payload):
+        return jflex.two_time_scale(jflex.ArmParams.paper_mu().replace(payload_mass=payload), 0.0).mu
+
+    good = jax.vmap(mu_of)(jnp.array([0.0, 0.1]))
+    assert np.all(np.isfinite(np.asarray(good)))
+    with pytest.raises(eqx.EquinoxRuntimeError, match="ArmParams.payload_mass must be >= 0"):
+        jax.block_until_ready(jax.vmap(mu_of)(jnp.array([0.1, -0.1])))
+
+
+# Under jax.jit an equinox.error_if surfaces as the runtime's error carrying the message
+# (EquinoxRuntimeError under eqx.filter_jit or eagerly, a wrapped ValueError under jax.jit).
+RUNTIME_ERRORS = (eqx.EquinoxRuntimeError, ValueError)
+
+
+def test_armparams_traced_bad_value_fails_under_jit():
+    make = jax.jit(lambda ei: jflex.ArmParams(flexural_rigidities=(ei, 1.0)).flexural_rigidities)
+    np.testing.assert_array_equal(np.asarray(make(2.0)), [2.0, 1.0])
+    with pytest.raises(RUNTIME_ERRORS, match="flexural_rigidities must be positive"):
+        jax.block_until_ready(make(-1.0))
+
+
+def test_solve_lyapunov_traced_nan_fails_under_jit():
+    solve = jax.jit(lambda Q: jflex.solve_lyapunov(STABLE, Q))
+    X = np.asarray(solve(EYE2))
+    np.testing.assert_allclose(STABLE @ X + X @ STABLE.T + EYE2, 0.0, atol=1e-13)  # the good call: the equation holds
+    with pytest.raises(RUNTIME_ERRORS, match="Q must be finite"):
+        jax.block_until_ready(solve(NAN2))
