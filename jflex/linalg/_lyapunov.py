@@ -16,22 +16,17 @@ forward algorithm:
   A_cl^T dP + dP A_cl + (dA^T P + P dA - P dG P + dQ) = 0 with the closed loop
   A_cl = A - G P, solved with ``solve_lyapunov``.
 
-Forward algorithms (chosen by measurement, see ``benchmarks/bench_lyapunov.py``):
-the Lyapunov equation is solved by the Kronecker-product system
-(A (x) I + I (x) A) vec X = -vec Q with an LU solve and one step of iterative
-refinement (``method="kron"``, the default). Measured on CPU (one thread):
-it has the smallest backward error of all candidates (kron, sign function,
-eigen-decomposition, complex-Schur Bartels-Stewart, scipy) at spectral
-abscissae from -1e-1 down to -1e-6, where the compensator optimiser works
-(at -1e-8 Schur is 5x better: 6e-17 against 3e-16), needs
-no iteration (nothing to fail to converge), and costs about 0.25 ms at n = 12
-(the augmented system of eq. 20), but grows as n^6 (about 5 ms at n = 24, and
-vmap of the LU is no faster per system than a single call).
-``method="sign"`` (matrix-sign-function Newton iteration with determinant
-scaling and two refinement steps, O(n^3) per step) is 3-10x faster for
-n >= 16 or batched, equally accurate down to an abscissa of -1e-6, but loses
-accuracy at -1e-8 and for nearly singular A. The eigen-decomposition is the
-fastest, but 10x less accurate and unreliable for non-normal A.
+Forward algorithms (compared in ``benchmarks/bench_lyapunov.py``, tables in
+``docs/benchmarks.md``): ``method="kron"`` (the default) solves the
+Kronecker-product system (A (x) I + I (x) A) vec X = -vec Q by LU with one step
+of iterative refinement: no iteration that could fail to converge, the smallest
+backward error of the candidates near the stability boundary where the
+compensator optimiser works, but O(n^6). ``method="sign"`` is the
+matrix-sign-function Newton iteration with determinant scaling and two
+refinement steps, O(n^3) per step: faster for larger n or batches, as accurate
+away from the stability boundary, less accurate very close to it and for nearly
+singular A. Some of the derivatives of the Lyapunov solution (``kron_factor``,
+``kron_solve``) reuse one Kronecker factorisation for many right-hand sides.
 """
 
 from __future__ import annotations

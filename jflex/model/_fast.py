@@ -67,7 +67,8 @@ def paper_fast_subsystem() -> FastSubsystem:
     """The fast subsystem built from the paper's printed H'22s and H'21s (Section 4, q2 = 0).
 
     This is the route to reproduce the paper's fast design from its own numbers:
-    the jflex model does not reproduce the printed matrices (see the README).
+    the jflex model does not reproduce the printed matrices (see docs/reproduction.md
+    and docs/model_vs_paper.md).
 
     Returns:
         The `FastSubsystem` (A, B, C) with A (8, 8), B (8, 2), C (4, 8).
