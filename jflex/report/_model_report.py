@@ -225,7 +225,7 @@ def write_report(out_dir: str, sections: dict, markdown_parts: list[str]) -> tup
         "",
         "Siciliano, Prasad and Calise, *Design of a Composite Controller for a Two-Link Flexible "
         "Manipulator*, reproduced with jflex. Every paper number stands beside jflex's; where they "
-        "differ, the README's *Reproducing the paper* section says why as far as it is known.",
+        "differ, docs/reproduction.md in the jflex repository says why as far as it is known.",
         "",
     ]
     with open(md_path, "w") as f:
