@@ -32,7 +32,6 @@ import numpy as np  # noqa: E402
 import scipy.linalg as sl  # noqa: E402
 
 import jflex  # noqa: E402,F401  (enables float64)
-from jflex import _linalg  # noqa: E402
 from jflex.report import write_csv  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
@@ -65,8 +64,9 @@ def _lyap_schur(A, Q):
 
 
 CANDIDATES = {
-    "kron": _linalg._lyap_kron,
-    "sign": _linalg._lyap_sign,
+    # jflex's two forward methods through the public solver (check=False: no stability test).
+    "kron": lambda A, Q: jflex.solve_lyapunov(A, Q, check=False, method="kron"),
+    "sign": lambda A, Q: jflex.solve_lyapunov(A, Q, check=False, method="sign"),
     "eig": _lyap_eig,
     "schur": _lyap_schur,
 }
@@ -144,7 +144,7 @@ def main():
         rows.append(dict(n=n, method="scipy", compile_s=0.0, single_us=1e6 * t1, batch64_us=1e6 * tb,
                          max_rel_residual=res))
         # the public function (kron + custom_linear_solve wrapper, check=False)
-        pub = jax.jit(lambda A, Q: _linalg.solve_lyapunov(A, Q, check=False))
+        pub = jax.jit(lambda A, Q: jflex.solve_lyapunov(A, Q, check=False))
         c1, t1 = _time(pub, As[0], Qs[0])
         rows.append(dict(n=n, method="jflex.solve_lyapunov", compile_s=c1, single_us=1e6 * t1,
                          batch64_us=float("nan"), max_rel_residual=residual(As[0], Qs[0], np.asarray(pub(As[0], Qs[0])))))

@@ -37,11 +37,10 @@ import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
 
 import jflex  # noqa: E402
-from jflex import _dynamics as _dyn  # noqa: E402
+import jflex.model._dynamics as _dyn  # noqa: E402  (its closed form against its autodiff reference)
 from jflex.control import fast_design, paper_controllers  # noqa: E402
 from jflex.report import write_csv  # noqa: E402
 from jflex.sim import simulate  # noqa: E402
-from jflex.sim._simulate import _vector_field
 
 RTOL, ATOL = 1e-9, 1e-11
 DT = 1e-3
@@ -107,7 +106,10 @@ def bench_rhs(model, batch, n_evals=2000):
 
 def bench_scipy(model, controller, seconds):
     law = controller.discretise(model, DT)
-    rhs = jax.jit(lambda y, u: _vector_field(0.0, y, (model, u)))
+    # The same right-hand side as jflex.simulate's: (theta_dot, theta_ddot, power u . q_dot).
+    n = jflex.model.N_COORDINATES
+    rhs = jax.jit(lambda y, u: jnp.concatenate(
+        [y[n:2 * n], jflex.accelerations(model, y[:n], y[n:2 * n], u), (u @ y[n:n + jflex.model.N_JOINTS])[None]]))
     sample = jax.jit(lambda t, y, w: law.sample(model, t, y[:6], y[6:12], w))
     theta0 = jnp.concatenate([controller.slow.reference.q0, jnp.zeros(4)])
     y = np.concatenate([np.asarray(theta0), np.zeros(7)])

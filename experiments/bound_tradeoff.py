@@ -34,7 +34,7 @@ from jflex.design import (
     FACE_TOLERANCE,
     SINGLE_CONSTRAINTS,
 )
-from jflex.design._active_set import ACTIVE_SET_MAX_ITERATIONS, BOUND_CONSTRAINTS
+from jflex.design import ACTIVE_SET_MAX_ITERATIONS, BOUND_CONSTRAINTS
 from jflex.report import (  # noqa: E402
     CANONICAL,
     compensator_entry,

@@ -31,8 +31,6 @@ from scipy.optimize import least_squares
 import jflex
 from jflex import paper
 from jflex.model import ArmModel, ClampedModes, quadrature
-from jflex.model._dynamics import _mass_matrix
-from jflex.model._modes import _link_modes
 
 P22 = np.asarray(paper.H22P)
 P21 = np.asarray(paper.H21P)
@@ -98,7 +96,7 @@ def variant_model(
     ML, JL = params.tip_loads() if tip_loads is None else tip_loads
     per_link = []
     for i in range(2):
-        d = _link_modes(
+        d = jflex.model.link_modes(
             params.link_lengths[i], params.link_masses[i], params.flexural_rigidities[i], ML[i], JL[i]
         )
         if normalisation != "link_mass_with_tip":
@@ -154,7 +152,7 @@ def variant_primed(model, extra, *, mu_from=None, postmultiply=False, q2=0.0):
         postmultiply: H22 K_tilde and H21 (unchanged) instead of K_tilde H22, K_tilde H21.
     """
     theta = jnp.zeros(6).at[1].set(q2)
-    M = np.asarray(_mass_matrix(model, theta)) + extra
+    M = np.asarray(jflex.mass_matrix(model, theta)) + extra
     H = np.linalg.inv(M)
     k = np.asarray(model.modes.stiffness).reshape(-1)
     mu = 1.0 / (k.min() if mu_from is None else k[2 * mu_from[0] + mu_from[1]])

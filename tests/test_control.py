@@ -14,7 +14,7 @@ import scipy.integrate
 import scipy.signal
 
 import jflex
-from jflex import _paper
+from jflex import paper as _paper
 from jflex.control import (
     CompositeFullStateControl,
     CompositeOutputControl,

@@ -78,7 +78,7 @@ def test_closed_form_matches_autodiff_kinematics(arm, request, rng):
     # use the same kinematics as the reference, which differentiates the positions of every mass
     # element (`_points`) automatically. They agree to rounding (1e-12 relative) at 64 random
     # states with large deflections (0.2), on both arms and with gravity on.
-    from jflex import _dynamics
+    import jflex.model._dynamics as _dynamics  # the module's private closed forms and their autodiff references
 
     model = request.getfixturevalue(arm)
     thetas = _random_states(rng, 64, deflection=0.2)

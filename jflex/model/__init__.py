@@ -31,3 +31,4 @@ from ._timescale import TwoTimeScale as TwoTimeScale
 from ._timescale import fast_subsystem as fast_subsystem
 from ._timescale import quasi_steady_elastic_forces as quasi_steady_elastic_forces
 from ._timescale import two_time_scale as two_time_scale
+from ._modes import link_modes as link_modes

@@ -203,7 +203,24 @@ def _shape(beta, c1, c2, x, derivative):
     return beta**derivative * (c1 * p + c2 * q)
 
 
-def _link_modes(length, mass, EI, ML, JL):
+def link_modes(length, mass, EI, ML, JL) -> dict:
+    """The clamped-mass modes of one link with a tip mass and tip rotary inertia (Section 2).
+
+    The link is a uniform Euler-Bernoulli beam clamped at its hub, carrying ML and JL
+    at its tip; its modes are normalised to the link mass with the tip terms
+    (sum of rho phi^2 dx + ML phi_e^2 + JL phi_e'^2 = mass), root curvature positive.
+    `clamped_modes` calls this for both links with the tip loads of `ArmParams.tip_loads`;
+    it is public to study other tip loads and conventions.
+
+    Arguments:
+        length, mass, EI: the link's length (m), mass (kg) and flexural rigidity (N m^2).
+        ML, JL: the tip mass (kg) and rotary inertia (kg m^2).
+
+    Returns:
+        dict with, per mode: ``beta`` (wavenumber, 1/m), ``omega`` (rad/s),
+        ``stiffness`` (omega^2 mass), ``phi_e``, ``dphi_e`` (tip deflection and slope),
+        ``v``, ``w`` (modal integrals of rho phi and rho x phi), ``coefficients``.
+    """
     rho = mass / length
     alpha = ML / mass
     gamma = JL / (mass * length**2)
@@ -256,7 +273,7 @@ def clamped_modes(params: ArmParams) -> ClampedModes:
     """
     ML, JL = params.tip_loads()
     per_link = [
-        _link_modes(
+        link_modes(
             params.link_lengths[i],
             params.link_masses[i],
             params.flexural_rigidities[i],
