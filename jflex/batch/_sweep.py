@@ -40,6 +40,7 @@ from ..design import (
     margins_from_sigma,
     min_sigma_over_frequency,
 )
+from ..linalg import golden_section_search
 from ..model import (
     ArmModel,
     ArmParams,
@@ -55,7 +56,6 @@ from ._sharding import batch_map, run_chunked
 DEFAULT_FREQUENCIES = np.logspace(-2, 3, 241)
 #: Golden-section steps of the local refinement of the minimising frequency (bracket shrinks 0.618^n).
 REFINE_STEPS = 40
-_GOLDEN = 0.5 * (np.sqrt(5.0) - 1.0)
 #: Guards of the modal evaluation of sigma_min (`_ModalSensitivity`). A point is recomputed by direct
 #: solves (`jflex.design.min_sigma_over_frequency`) if ||V||_F ||V^-1||_F of the closed loop's
 #: eigenvectors exceeds MODAL_CONDITION_MAX (rounding amplified beyond ~1e-10), if V^-1 V differs from I by
@@ -311,34 +311,6 @@ def plant_modes(eigenvalues: Complex[Array, " n"], eigenvectors: Complex[Array, 
     return zeta[order], w[order]
 
 
-def _golden_refine(f, lo, hi, steps: int = REFINE_STEPS):
-    """Golden-section minimisation of a scalar function on [lo, hi]: fixed steps, one evaluation each (jit/vmap)."""
-
-    def body(_, state):
-        a, b, c, d, fc, fd = state
-        left = fc < fd  # the minimum lies in [a, d]
-        a, b = jnp.where(left, a, c), jnp.where(left, d, b)
-        x_new = jnp.where(left, b - _GOLDEN * (b - a), a + _GOLDEN * (b - a))
-        f_new = f(x_new)
-        c, d, fc, fd = (
-            jnp.where(left, x_new, d),
-            jnp.where(left, c, x_new),
-            jnp.where(left, f_new, fd),
-            jnp.where(left, fc, f_new),
-        )
-        return a, b, c, d, fc, fd
-
-    c = hi - _GOLDEN * (hi - lo)
-    d = lo + _GOLDEN * (hi - lo)
-    state = (lo, hi, c, d, f(c), f(d))
-    # Unrolled, not a fori_loop: a while loop in the vmapped, sharded kernel hung in execution with
-    # jax 0.10.2 on 2 host CPU devices (the single-device run was fine).
-    for i in range(steps):
-        state = body(i, state)
-    _, _, c, d, fc, fd = state
-    return jnp.where(fc < fd, c, d), jnp.minimum(fc, fd)
-
-
 def _loop_matrices(plant: FastSubsystem, controller: Controller):
     """(A_L, B_L, C_L) of L(s) = C_L (sI - A_L)^-1 B_L, the loop broken at the plant input (`jflex.design`)."""
     if isinstance(controller, FullStateController):
@@ -462,7 +434,7 @@ def _sigma_min_over_frequency(modal: _ModalSensitivity, loop, log_omegas):
     n = log_omegas.shape[0]
     lo = log_omegas[jnp.maximum(i - 1, 0)]
     hi = log_omegas[jnp.minimum(i + 1, n - 1)]
-    log_w, s = _golden_refine(modal.sigma_min, lo, hi)
+    log_w, s = golden_section_search(modal.sigma_min, lo, hi, REFINE_STEPS)
     better = s < sig[i]
     log_w, s = jnp.where(better, log_w, log_omegas[i]), jnp.where(better, s, sig[i])
     omega = jnp.exp(log_w)

@@ -20,8 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ..linalg import modal_damping
+from ..linalg import golden_section_search, modal_damping
 from ._ltr import CompensatorStructure
+
+#: Golden-section steps of `min_sigma_over_frequency` (the bracket shrinks by 0.618 per step).
+REFINE_STEPS = 60
 
 
 def loop_state_space(system, controller, structure: CompensatorStructure | None = None):
@@ -112,39 +115,37 @@ def margins_from_sigma(sigma_min: float | Float[ArrayLike, ""]) -> dict:
 def min_sigma_over_frequency(
     system, controller, *, structure: CompensatorStructure | None = None, omegas=None, refine: bool = True
 ) -> tuple[float, float]:
-    """min over w of sigma_min(I + L(j w)) and the frequency where it is reached.
+    """min over w of sigma_min(I + L(j w)) and the frequency where it is reached (eager, direct solves).
 
-    A logarithmic grid (default 1e-3 to 1e4, 2000 points) followed by a
-    golden-section refinement around the grid minimum.
+    The smallest singular value on a frequency grid, then (with ``refine``) a
+    golden-section search (`jflex.linalg.golden_section_search`, `REFINE_STEPS`
+    steps, in log w) between the grid neighbours of the grid minimum; the grid
+    minimum is kept if the search finds nothing smaller.
+
+    Arguments:
+        system: the plant, anything with A, B, C (e.g. a `FastSubsystem`).
+        controller: the full-state gain K, or (N, P_w) with ``structure`` (as in
+            `return_difference_sigma`).
+        structure: the `CompensatorStructure` of (N, P_w).
+        omegas: the frequency grid (rad per unit of the plant's time), default
+            `np.logspace(-3, 4, 2000)`.
+        refine: run the golden-section search.
 
     Returns:
         (sigma_min, frequency).
     """
     omegas = np.logspace(-3, 4, 2000) if omegas is None else np.asarray(omegas)
     loop = loop_state_space(system, controller, structure)
-
-    def f(w):
-        return _smallest_sigma_on_grid(*loop, w)
-
-    values = np.asarray(f(jnp.asarray(omegas)))
+    values = np.asarray(_smallest_sigma_on_grid(*loop, jnp.asarray(omegas)))
     i = int(np.argmin(values))
     if not refine:
         return float(values[i]), float(omegas[i])
     lo, hi = np.log(omegas[max(i - 1, 0)]), np.log(omegas[min(i + 1, len(omegas) - 1)])
-    g = (np.sqrt(5) - 1) / 2
-    a, b = lo, hi
-    for _ in range(60):
-        c, d = b - g * (b - a), a + g * (b - a)
-        fc, fd = np.asarray(f(jnp.exp(jnp.asarray([c, d]))))
-        if fc < fd:
-            b = d
-        else:
-            a = c
-    w = float(np.exp(0.5 * (a + b)))
-    s = float(np.asarray(f(jnp.asarray([w])))[0])
-    if s > values[i]:
+    log_w, s = golden_section_search(lambda x: _smallest_sigma_on_grid(*loop, jnp.exp(x)[None])[0], lo, hi,
+                                     REFINE_STEPS)
+    if float(s) > values[i]:
         return float(values[i]), float(omegas[i])
-    return s, w
+    return float(s), float(np.exp(log_w))
 
 
 def closed_loop_plant_modes(system, controller, *, structure: CompensatorStructure | None = None) -> dict:

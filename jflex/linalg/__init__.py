@@ -1,5 +1,7 @@
-"""Differentiable matrix equations and spectral quantities: Lyapunov (eq. 21-22), Riccati and LQR (eq. 15), the spectral abscissa, modal damping, the trust-region step."""
+"""Differentiable matrix equations and spectral quantities: Lyapunov (eq. 21-22), Riccati and LQR (eq. 15), the spectral abscissa, modal damping, the trust-region step, golden-section search."""
 
+from ._golden import GOLDEN as GOLDEN
+from ._golden import golden_section_search as golden_section_search
 from ._lyapunov import kron_factor as kron_factor
 from ._lyapunov import kron_solve as kron_solve
 from ._lyapunov import solve_lyapunov as solve_lyapunov
