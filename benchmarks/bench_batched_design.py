@@ -34,7 +34,8 @@ from bench_optimisers import assess, scipy_reference
 from bench_sweep import time_best, write_tables
 
 import jflex
-from jflex.batch import CompensatorController, gain_schedule
+from jflex.batch import gain_schedule
+from jflex.control import FastGain
 from jflex.design import CompensatorStructure, ltr_problem, stabilising_start
 
 BUDGET_LADDER = (1, 2, 3, 5, 10, 20, 30, 50, 75, *range(100, 201, 5), 250, 300, 500, 1000)
@@ -54,7 +55,7 @@ def main(argv=None):
     K0 = jflex.full_state_design(plant0).K
     problem0 = ltr_problem(plant0.A, plant0.B, plant0.C, K0, (1, 3), 1e-6)
     G0, _ = stabilising_start(problem0, target_abscissa=-0.05)
-    start = CompensatorController(G0, CompensatorStructure((1, 3)))
+    start = FastGain.compensator(G0, CompensatorStructure((1, 3)))
     grid = np.linspace(-np.pi / 3, np.pi / 3, args.n)
 
     t = time.perf_counter()

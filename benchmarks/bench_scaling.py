@@ -20,7 +20,8 @@ import numpy as np
 from bench_sweep import write_tables
 
 import jflex
-from jflex.batch import CompensatorController, gain_schedule, sweep
+from jflex.batch import gain_schedule, sweep
+from jflex.control import FastGain
 from jflex.design import CompensatorStructure, ltr_problem, stabilising_start
 
 
@@ -60,7 +61,7 @@ def main(argv=None):
     if sizes:
         problem0 = ltr_problem(plant0.A, plant0.B, plant0.C, lqr0.K, (1, 3), 1e-6)
         G0, _ = stabilising_start(problem0, target_abscissa=-0.05)
-        start = CompensatorController(G0, CompensatorStructure((1, 3)))
+        start = FastGain.compensator(G0, CompensatorStructure((1, 3)))
         for n in sizes:
             grid = np.linspace(-np.pi / 3, np.pi / 3, n) if n > 1 else np.zeros(1)
             first, best = timed(lambda: gain_schedule(model, grid, start, max_iterations=args.design_iterations),

@@ -68,7 +68,7 @@ def bench_batch(model, controller, batch, t_final):
     factors = jnp.linspace(0.5, 1.5, batch)
 
     def one(f):
-        c = type(controller)(controller.slow, controller.K_f * f, zs_rate=controller.zs_rate)
+        c = type(controller)(controller.slow, controller.fast.K * f, zs_rate=controller.zs_rate)
         return simulate(model, c, t_final=t_final, rtol=RTOL, atol=ATOL, save_every=100).theta[-1]
 
     fn = jax.jit(jax.vmap(one))
@@ -142,7 +142,7 @@ def main(argv=None):
 
     t_final = 8.0
     model = jflex.arm_model(jflex.ArmParams.paper_mu())
-    design = fast_design(jflex.fast_subsystem(model, 0.0), compensator=False, source="model")
+    design = fast_design(jflex.fast_subsystem(model, 0.0), compensator=False)
     controller = paper_controllers(model, design=design)["composite_full_state"]
 
     rhs = bench_rhs(model, args.batch)

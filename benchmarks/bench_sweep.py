@@ -30,19 +30,18 @@ import scipy.optimize
 import jflex
 from jflex.batch import (
     DEFAULT_FREQUENCIES,
-    CompensatorController,
-    FullStateController,
     q2_grid_with_zero,
     sweep,
 )
-from jflex.design import CompensatorStructure, loop_state_space, ltr_problem
+from jflex.control import FastGain
+from jflex.design import CompensatorStructure, ltr_problem
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
 def reference_point(A, B, C, controller, omegas):
     """One q2 with scipy / python-control / numpy (the same quantities as jflex.batch)."""
-    if isinstance(controller, FullStateController):
+    if not controller.is_compensator:
         K = np.asarray(controller.K)
         A_cl = A - B @ K
         A_L, B_L, C_L = A, B, K
@@ -50,8 +49,7 @@ def reference_point(A, B, C, controller, omegas):
         G = np.asarray(controller.G)
         A_aug, B_aug, C_aug = (np.asarray(m) for m in controller.structure.augment(A, B, C))
         A_cl = A_aug - B_aug @ G @ C_aug
-        A_L, B_L, C_L = (np.asarray(m) for m in loop_state_space(
-            jflex.FastSubsystem(A, B, C), controller.structure.split(controller.G), controller.structure))
+        A_L, B_L, C_L = (np.asarray(m) for m in controller.loop_state_space(jflex.FastSubsystem(A, B, C)))
     ev, V = np.linalg.eig(A_cl)
     n = A.shape[0]
     share = np.sum(np.abs(V[:n]) ** 2, axis=0) / np.sum(np.abs(V) ** 2, axis=0)
@@ -98,13 +96,13 @@ def main(argv=None):
     grid = q2_grid_with_zero(args.n_q2)
     plant0 = jflex.fast_subsystem(model, 0.0)
     lqr0 = jflex.full_state_design(plant0)
-    designs = {"full_state": FullStateController(lqr0.K)}
+    designs = {"full_state": FastGain.full_state(lqr0.K)}
     if not args.no_compensator:
         from jflex.design import stabilising_start
 
         problem = ltr_problem(plant0.A, plant0.B, plant0.C, lqr0.K, (1, 3), 1e-6)
         G, ok = stabilising_start(problem, target_abscissa=-0.05)
-        designs["compensator"] = CompensatorController(G, CompensatorStructure((1, 3)))
+        designs["compensator"] = FastGain.compensator(G, CompensatorStructure((1, 3)))
     plants = jax.jit(jax.vmap(lambda q: jflex.fast_subsystem(model, q)))(jnp.asarray(grid))
     plants = [tuple(np.asarray(m[i]) for m in plants) for i in range(grid.size)]
 

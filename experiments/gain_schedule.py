@@ -22,13 +22,13 @@ import numpy as np
 
 import jflex
 from jflex.batch import (
-    CompensatorController,
     gain_schedule,
     multi_model_design,
     nominal_designs,
     q2_grid_with_zero,
     sweep,
 )
+from jflex.control import FastGain, fast_gain
 from jflex.design import CompensatorStructure
 from jflex.report import plot_gain_schedule, plot_sweep, summarise_sweep
 
@@ -43,10 +43,10 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     params = jflex.ArmParams.paper_mu()
     if args.start:
-        start = CompensatorController(np.load(args.start), CompensatorStructure((1, 3)))
+        start = FastGain.compensator(np.load(args.start), CompensatorStructure((1, 3)))
     else:
         start = nominal_designs(params, progress=True)["compensator"]
-    start = start if isinstance(start, CompensatorController) else CompensatorController(start.G, CompensatorStructure((1, 3)))
+    start = fast_gain(start)
     np.save(os.path.join(args.out, "G_q2_0.npy"), np.asarray(start.G))
 
     schedule = gain_schedule(params, np.linspace(-np.pi / 2, np.pi / 2, args.n), start, max_iterations=args.iterations)

@@ -11,7 +11,7 @@ import argparse
 import numpy as np
 
 import jflex
-from jflex.batch import CompensatorController
+from jflex.control import FastGain
 from jflex.design import CompensatorStructure
 from jflex.report import sweep_command
 
@@ -28,7 +28,7 @@ def main(argv=None):
         params = jflex.ArmParams.paper_mu()
         designs = {
             "full_state": jflex.full_state_design(jflex.fast_subsystem(params, 0.0)),
-            "compensator": CompensatorController(np.load(args.compensator), CompensatorStructure((1, 3))),
+            "compensator": FastGain.compensator(np.load(args.compensator), CompensatorStructure((1, 3))),
         }
     sweep_command(args.out, n_q2=args.n_q2, quick=args.quick, designs=designs)
 

@@ -37,10 +37,11 @@ from .control import AbstractController as AbstractController  # noqa: E402
 from .control import CompositeFullStateControl as CompositeFullStateControl  # noqa: E402
 from .control import CompositeOutputControl as CompositeOutputControl  # noqa: E402
 from .control import ControlSignals as ControlSignals  # noqa: E402
-from .control import FastDesign as FastDesign  # noqa: E402
+from .control import FastGain as FastGain  # noqa: E402
 from .control import ReferenceTrajectory as ReferenceTrajectory  # noqa: E402
 from .control import SlowControl as SlowControl  # noqa: E402
 from .control import fast_design as fast_design  # noqa: E402
+from .control import fast_gain as fast_gain  # noqa: E402
 from .control import paper_controllers as paper_controllers  # noqa: E402
 from .control import reference_trajectory as reference_trajectory  # noqa: E402
 from .design import CompensatorDesign as CompensatorDesign  # noqa: E402

@@ -14,11 +14,11 @@ import scipy.integrate
 import scipy.signal
 
 import jflex
-from jflex import _paper
+from jflex import paper as _paper
 from jflex.control import (
     CompositeFullStateControl,
     CompositeOutputControl,
-    FastDesign,
+    FastGain,
     ReferenceTrajectory,
     SlowControl,
     paper_controllers,
@@ -148,6 +148,7 @@ def test_full_state_law_vanishes_on_slow_manifold(paper_mu_model, state, full_st
 
 
 def _structure(l1, l2):
+    """H0 and P0 of eq. (18-19) written out by hand (the reference for `jflex.CompensatorStructure`)."""
     p = l1 + l2
     H0 = np.zeros((2, p))
     P0 = np.zeros((p, p))
@@ -164,7 +165,7 @@ def test_compensator_zoh_matches_scipy(paper_mu_model, rng):
     H0, P0 = _structure(2, 2)
     N = rng.normal(size=(4, 4)) * 30
     P_w = rng.normal(size=(4, 2)) * 30
-    ctrl = CompositeOutputControl(SlowControl(), jnp.asarray(H0), jnp.asarray(P0), jnp.asarray(N), jnp.asarray(P_w))
+    ctrl = CompositeOutputControl(SlowControl(), FastGain.compensator((N, P_w), jflex.CompensatorStructure((2, 2))))
     disc = ctrl.discretise(paper_mu_model, 1e-3)
     mu = float(jflex.two_time_scale(paper_mu_model, 0.0).mu)
     F = (P0 - P_w @ H0) / np.sqrt(mu)
@@ -210,15 +211,17 @@ def test_controllers_are_pytrees(paper_mu_model, state, full_state_gain):
 
 def test_paper_controllers_and_bad_input(paper_mu_model, full_state_gain):
     """paper_controllers returns the three keys; K_P, K_D are the paper's 2.25 I and 3 I."""
-    H0, P0 = _structure(1, 3)
-    design = FastDesign(K_f=full_state_gain, H0=jnp.asarray(H0), P0=jnp.asarray(P0),
-                        N=jnp.ones((4, 4)), P_w=jnp.ones((4, 2)), source="test")
+    structure = jflex.CompensatorStructure((1, 3))
+    design = {"full_state": FastGain.full_state(full_state_gain),
+              "compensator": FastGain.compensator((jnp.ones((4, 4)), jnp.ones((4, 2))), structure)}
     ctrls = paper_controllers(paper_mu_model, design=design)
     assert set(ctrls) == {"slow", "composite_full_state", "composite_output"}
     np.testing.assert_allclose(ctrls["slow"].K_P, 2.25 * np.eye(2))
     np.testing.assert_allclose(ctrls["slow"].K_D, 3.0 * np.eye(2))
-    no_comp = paper_controllers(paper_mu_model, design=FastDesign(K_f=full_state_gain))
+    no_comp = paper_controllers(paper_mu_model, design=FastGain.full_state(full_state_gain))
     assert set(no_comp) == {"slow", "composite_full_state"}
+    with pytest.raises(ValueError, match="design"):  # a dict keyed by the wrong kind
+        paper_controllers(paper_mu_model, design={"compensator": FastGain.full_state(full_state_gain)})
     with pytest.raises(ValueError, match="K_f"):
         CompositeFullStateControl(SlowControl(), jnp.ones((2, 4)))
     with pytest.raises(ValueError, match="zs_rate"):
@@ -226,6 +229,10 @@ def test_paper_controllers_and_bad_input(paper_mu_model, full_state_gain):
     with pytest.raises(ValueError, match="K_P"):
         SlowControl(K_P=jnp.ones(3))
     with pytest.raises(ValueError, match="N must have shape"):
-        CompositeOutputControl(SlowControl(), jnp.asarray(H0), jnp.asarray(P0), jnp.ones((4, 3)), jnp.ones((4, 2)))
+        CompositeOutputControl(SlowControl(), FastGain.compensator((jnp.ones((4, 3)), jnp.ones((4, 2))), structure))
+    with pytest.raises(ValueError, match="compensator"):
+        CompositeOutputControl(SlowControl(), full_state_gain)
+    with pytest.raises(ValueError, match="full-state"):
+        CompositeFullStateControl(SlowControl(), design["compensator"])
     with pytest.raises(ValueError, match="design"):
         paper_controllers(paper_mu_model, design="guess")

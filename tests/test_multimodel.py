@@ -12,7 +12,6 @@ from test_sweep import (
 import jflex
 from jflex.batch import (
     BATCH_DEFAULTS,
-    CompensatorController,
     gain_schedule,
     multi_model_design,
 )
@@ -33,7 +32,7 @@ ITERATIONS = 4  # a few Newton steps: the tests check the batching, not the opti
 
 @pytest.fixture(scope="session")
 def start():
-    return CompensatorController(jnp.asarray(stabilising_compensator()), CompensatorStructure((1, 3)))
+    return jflex.FastGain.compensator(stabilising_compensator(), CompensatorStructure((1, 3)))
 
 
 @pytest.fixture(scope="session")
@@ -155,4 +154,4 @@ def test_bad_input(paper_mu_params, paper_mu_model, start):
     with pytest.raises(ValueError, match="unknown optimiser options"):
         gain_schedule(paper_mu_model, [0.0], start, max_iter=3)
     with pytest.raises(ValueError, match="G must be"):
-        gain_schedule(paper_mu_model, [0.0], CompensatorController(jnp.zeros((4, 5)), start.structure))
+        gain_schedule(paper_mu_model, [0.0], jflex.FastGain.compensator(jnp.zeros((4, 5)), start.structure))

@@ -283,10 +283,10 @@ def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_prob
 def test_design_result_defines_its_controller(paper_problem, default_design):
     # `jflex sweep` passes the CompensatorDesign itself to `sweep`: the result must carry its
     # structure, and the controller built from it must have exactly the design's gain.
-    from jflex.batch import CompensatorController, as_controller
+    from jflex.control import fast_gain
 
-    c = as_controller(default_design)
-    assert isinstance(c, CompensatorController)
+    c = fast_gain(default_design)
+    assert c.kind == "compensator"
     assert c.structure.obs_indices == paper_problem.structure.obs_indices == (2, 2)
     np.testing.assert_array_equal(np.asarray(c.G), np.asarray(default_design.G))
 

@@ -23,7 +23,7 @@ import pytest
 
 import jflex
 from jflex.control import (
-    FastDesign,
+    FastGain,
     ReferenceTrajectory,
     SlowControl,
     paper_controllers,
@@ -56,9 +56,7 @@ def design(paper_mu_model):
     system = jflex.fast_subsystem(paper_mu_model, 0.0)
     K = full_state_design(system).K
     structure = jflex.CompensatorStructure((1, 3))
-    H0, P0 = np.asarray(structure.H0()), np.asarray(structure.P0())
-    return FastDesign(K_f=K, H0=jnp.asarray(H0), P0=jnp.asarray(P0), N=jnp.asarray(_N), P_w=jnp.asarray(_P_W),
-                      source="model (stored)")
+    return {"full_state": FastGain.full_state(K), "compensator": FastGain.compensator((_N, _P_W), structure)}
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +84,8 @@ def test_stored_compensator_still_fits(paper_mu_model, design):
     margin: spectral abscissa <= -0.01 (tau scale)."""
     s = jflex.fast_subsystem(paper_mu_model, 0.0)
     A, B, C = (np.asarray(m) for m in s)
-    H0, P0, N, P_w = (np.asarray(m) for m in (design.H0, design.P0, design.N, design.P_w))
+    structure = design["compensator"].structure
+    H0, P0, N, P_w = (np.asarray(m) for m in (structure.H0(), structure.P0(), _N, _P_W))
     closed = np.block([[A, -B @ H0], [-N @ C, P0 - P_w @ H0]])
     assert np.max(np.linalg.eigvals(closed).real) <= -0.01 * (1 - 1e-6)
 

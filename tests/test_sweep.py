@@ -17,14 +17,11 @@ import jflex.batch._sweep
 from jflex.batch import (
     DEFAULT_FREQUENCIES,
     SWEEP_CSV_COLUMNS,
-    CompensatorController,
-    FullStateController,
     sweep,
     sweep_parameters,
 )
 from jflex.batch._sweep import (
     MODAL_CONDITION_MAX,
-    _loop_matrices,
     _ModalSensitivity,
     _scaled_plant,
     _smallest_singular_value,
@@ -36,6 +33,7 @@ from jflex.design import (
     min_sigma_over_frequency,
     return_difference_sigma,
 )
+from jflex.control import FastGain
 from jflex.report import read_sweep_csv, sweep_command
 
 # 1 degree apart near 0 and beyond 107 deg, where the q2 = 0 LQR loses stability (found by the sweep itself,
@@ -73,7 +71,7 @@ def lqr0(plant0):
 
 @pytest.fixture(scope="session")
 def compensator0():
-    return CompensatorController(jnp.asarray(stabilising_compensator()), CompensatorStructure((1, 3)))
+    return FastGain.compensator(stabilising_compensator(), CompensatorStructure((1, 3)))
 
 
 @pytest.fixture(scope="session")
@@ -107,18 +105,16 @@ def test_sweep_at_q2_zero_equals_single_point(full_state_sweep, compensator_swee
 def test_closed_form_singular_value_equals_robustness_svd(plant0, lqr0, compensator0):
     # The 2x2 closed form used under vmap against the SVD of return_difference_sigma.
     w = np.logspace(-2, 3, 7)
-    for ctrl, arg, kw in (
-        (FullStateController(lqr0.K), lqr0.K, {}),
-        (compensator0, compensator0.structure.split(compensator0.G), {"structure": compensator0.structure}),
-    ):
-        loop = _loop_matrices(plant0, ctrl)
+    for ctrl in (FastGain.full_state(lqr0.K), compensator0):
+        arg, structure = ctrl.loop_arguments()
+        loop = ctrl.loop_state_space(plant0)
         mine = np.asarray(jax.jit(jax.vmap(_smallest_singular_value, in_axes=(None, 0)))(loop, jnp.asarray(w)))
-        ref = np.asarray(return_difference_sigma(plant0, arg, w, **kw))[:, -1]
+        ref = np.asarray(return_difference_sigma(plant0, arg, w, structure=structure))[:, -1]
         np.testing.assert_allclose(mine, ref, rtol=1e-10)
 
 
 def _modal(ctrl, plant):
-    loop = _loop_matrices(plant, ctrl)
+    loop = ctrl.loop_state_space(plant)
     eigenvalues, left, right = jax.lax.linalg.eig(ctrl.closed_loop(plant), compute_left_eigenvectors=True)
     return _ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
 
@@ -127,15 +123,13 @@ def test_modal_sensitivity_equals_direct_svd(plant0, lqr0, compensator0):
     # 1 / sigma_max of (I + L)^-1 = I - C_L (sI - A_cl)^-1 B_L in the closed loop's modal coordinates (what the
     # sweep evaluates on its grid) against the SVD of I + L by direct solves (jflex.design).
     w = np.logspace(-2, 3, 7)
-    for ctrl, arg, kw in (
-        (FullStateController(lqr0.K), lqr0.K, {}),
-        (compensator0, compensator0.structure.split(compensator0.G), {"structure": compensator0.structure}),
-    ):
-        A_L, B_L, C_L = (np.asarray(m) for m in _loop_matrices(plant0, ctrl))
+    for ctrl in (FastGain.full_state(lqr0.K), compensator0):
+        arg, structure = ctrl.loop_arguments()
+        A_L, B_L, C_L = (np.asarray(m) for m in ctrl.loop_state_space(plant0))
         # The identity the modal form relies on: the controller's closed loop is A_L - B_L C_L.
         np.testing.assert_allclose(np.asarray(ctrl.closed_loop(plant0)), A_L - B_L @ C_L, rtol=0, atol=1e-12)
         modal = _modal(ctrl, plant0)
-        ref = np.asarray(return_difference_sigma(plant0, arg, w, **kw))[:, -1]
+        ref = np.asarray(return_difference_sigma(plant0, arg, w, structure=structure))[:, -1]
         np.testing.assert_allclose(np.asarray(modal.sigma_min(jnp.log(w))), ref, rtol=1e-10)
         assert float(modal.condition) < 1e4 and float(modal.biorthogonality) < 1e-12  # a well-conditioned basis
 
@@ -274,11 +268,11 @@ def test_bad_input(paper_mu_model, lqr0, compensator0):
     with pytest.raises(ValueError, match="1-D"):
         sweep(paper_mu_model, np.zeros((2, 2)), lqr0)
     with pytest.raises(ValueError, match="must be \\(2, 8\\)"):
-        sweep(paper_mu_model, [0.0], FullStateController(jnp.zeros((2, 6))))
+        sweep(paper_mu_model, [0.0], FastGain.full_state(jnp.zeros((2, 6))))
     with pytest.raises(ValueError, match="does not stabilise"):
-        sweep(paper_mu_model, [0.0, 1.0], FullStateController(jnp.zeros((2, 8))))
+        sweep(paper_mu_model, [0.0, 1.0], FastGain.full_state(jnp.zeros((2, 8))))
     with pytest.raises(ValueError, match="G must be"):
-        sweep(paper_mu_model, [0.0], CompensatorController(jnp.zeros((4, 5)), compensator0.structure))
+        sweep(paper_mu_model, [0.0], FastGain.compensator(jnp.zeros((4, 5)), compensator0.structure))
     with pytest.raises(ValueError, match="positive"):
         sweep_parameters(jflex.ArmParams.paper_mu(), [0.0], lqr0, stiffness_scales=[1.0, -1.0])
 

@@ -14,10 +14,7 @@ from ._sharding import run_chunked as run_chunked
 from ._sharding import stack_pytrees as stack_pytrees
 from ._sweep import DEFAULT_FREQUENCIES as DEFAULT_FREQUENCIES
 from ._sweep import SWEEP_CSV_COLUMNS as SWEEP_CSV_COLUMNS
-from ._sweep import CompensatorController as CompensatorController
-from ._sweep import FullStateController as FullStateController
 from ._sweep import SweepResult as SweepResult
-from ._sweep import as_controller as as_controller
 from ._sweep import check_grid as check_grid
 from ._sweep import check_nominal_stability as check_nominal_stability
 from ._sweep import nominal_designs as nominal_designs

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ..control import FastGain, fast_gain
 from ..design import (
     BARRIER_DEFAULTS,
     KKT_TOLERANCE,
@@ -47,10 +48,8 @@ from ..model import ArmModel, ArmParams, arm_model, fast_subsystem, two_time_sca
 from ..model import paper as _paper
 from ._sharding import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
 from ._sweep import (
-    CompensatorController,
     SweepResult,
     _scaled_plant,
-    as_controller,
     check_grid,
     sweep,
 )
@@ -227,7 +226,7 @@ def gain_schedule(
         params: the arm.
         q2_grid: 1-D grid of q2 (rad), finite.
         start: the warm start, normally the q2 = 0 compensator design (a
-            `CompensatorDesign`, a `CompensatorController`, or a gain G with ``structure``).
+            `CompensatorDesign`, a compensator `jflex.FastGain`, or a gain G with ``structure``).
         structure: the `CompensatorStructure` if ``start`` does not carry it.
         rho: the LTR control weight (eq. 26).
         margin: the stability margin of the canonical problem (fast time scale).
@@ -248,8 +247,8 @@ def gain_schedule(
         ValueError: bad grid, unknown options, or a start of the wrong shape.
     """
     q2 = check_grid("q2_grid", q2_grid)
-    start = as_controller(start, structure)
-    if not isinstance(start, CompensatorController):
+    start = fast_gain(start, structure)
+    if not start.is_compensator:
         raise ValueError("gain_schedule needs a compensator start (G and its structure)")
     model = arm_model(params)
     start.check_plant(fast_subsystem(model, float(q2[0])))
@@ -304,8 +303,9 @@ class MultiModelDesign(eqx.Module):
     aggregate: str = eqx.field(static=True, default="sum")
 
     @property
-    def controller(self) -> CompensatorController:
-        return CompensatorController(jnp.asarray(self.G), self.structure)
+    def controller(self) -> FastGain:
+        """The common compensator as a `jflex.FastGain`."""
+        return FastGain.compensator(self.G, self.structure)
 
 
 def _stack(trees):
@@ -373,7 +373,7 @@ def multi_model_design(
         params: the nominal arm (`ArmParams`); the design's time scale is its mu at q2 = 0.
         q2_values: 1-D array of the design configurations' q2.
         start: a gain stabilising every configuration with the margin (e.g. the q2 = 0
-            design), as a design result, a `CompensatorController`, or G with ``structure``;
+            design), as a design result, a compensator `jflex.FastGain`, or G with ``structure``;
             None: `jflex.stabilising_start` for all the configurations at once, from G = 0,
             with ``structure`` (default (1, 3)).
         payload_masses: optional 1-D array, same length as q2_values (pairs), kg.
@@ -402,8 +402,8 @@ def multi_model_design(
     if payload.shape != q2.shape:
         raise ValueError(f"payload_masses must pair with q2_values: lengths {payload.size} and {q2.size}")
     if start is not None:
-        start = as_controller(start, structure)
-        if not isinstance(start, CompensatorController):
+        start = fast_gain(start, structure)
+        if not start.is_compensator:
             raise ValueError("multi_model_design needs a compensator start (G and its structure) or None")
         structure = start.structure
     if structure is None:
@@ -421,7 +421,7 @@ def multi_model_design(
         G0, ok = stabilising_start(problems, target_abscissa=-max(5 * margin, 0.05))
         if not ok:
             raise RuntimeError("stabilising_start found no gain that meets the margin at every design configuration")
-        start = CompensatorController(G0, structure)
+        start = FastGain.compensator(G0, structure)
     for problem, qi, pi in zip(problems, q2, payload):
         alpha = float(spectral_abscissa(closed_loop(problem, start.G)))
         if not alpha < -margin:
@@ -447,7 +447,7 @@ def multi_model_design(
     fine = np.linspace(-np.pi, np.pi, 361) if check_grid_q2 is None else np.asarray(check_grid_q2, dtype=float)
     check = None
     stable = False
-    controller = CompensatorController(G, start.structure)
+    controller = FastGain.compensator(G, start.structure)
     if fine.size and feasible:
         try:
             check = sweep(params, fine, controller, nominal_q2=float(q2[np.argmin(np.abs(q2))]))

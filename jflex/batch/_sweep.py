@@ -34,9 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Complex, Float
 
+from ..control import FastGain, fast_gain
 from ..design import (
     CompensatorStructure,
-    loop_state_space,
     margins_from_sigma,
     min_sigma_over_frequency,
 )
@@ -78,101 +78,6 @@ SWEEP_CSV_COLUMNS = (
     "phase_margin_deg",
     "stable",
 )
-
-
-# --------------------------------------------------------------------------- controllers
-
-
-class FullStateController(eqx.Module):
-    """The full-state fast control u_f = -K x (eq. 15), held fixed in a sweep.
-
-    Attributes:
-        K: (m, s) gain [K_Pf K_Df].
-    """
-
-    K: Float[Array, "m s"]
-
-    @property
-    def kind(self) -> str:
-        return "full_state"
-
-    def closed_loop(self, plant: FastSubsystem) -> Float[Array, "s s"]:
-        """A - B K."""
-        return plant.A - plant.B @ self.K
-
-    def check_plant(self, plant: FastSubsystem) -> None:
-        s, m = np.shape(plant.B)
-        if np.shape(self.K) != (m, s):
-            raise ValueError(f"the full-state gain K must be ({m}, {s}) for this plant, got {np.shape(self.K)}")
-
-
-class CompensatorController(eqx.Module):
-    """The fixed-order compensator of eq. (17) with gains G = [N P_w], held fixed in a sweep.
-
-    Attributes:
-        G: (p, r + m) gain [N P_w] of eq. (20e).
-        structure: the `CompensatorStructure` (H0, P0 of eq. 18-19), static.
-    """
-
-    G: Float[Array, "p q"]
-    structure: CompensatorStructure = eqx.field(static=True)
-
-    @property
-    def kind(self) -> str:
-        return "compensator"
-
-    def closed_loop(self, plant: FastSubsystem) -> Float[Array, "n n"]:
-        """A~ - B~ G C~ (eq. 20, 23) with the plant of this configuration and G fixed."""
-        A_aug, B_aug, C_aug = self.structure.augment(plant.A, plant.B, plant.C)
-        return A_aug - B_aug @ self.G @ C_aug
-
-    def check_plant(self, plant: FastSubsystem) -> None:
-        r, m, p = np.shape(plant.C)[0], np.shape(plant.B)[1], self.structure.order
-        if m != self.structure.n_inputs:
-            raise ValueError(f"the plant has {m} inputs, the compensator structure {self.structure.n_inputs}")
-        if np.shape(self.G) != (p, r + m):
-            raise ValueError(f"the compensator gain G must be ({p}, {r + m}) for this plant, got {np.shape(self.G)}")
-
-
-Controller = FullStateController | CompensatorController
-
-
-def as_controller(design: Any, structure: CompensatorStructure | None = None) -> Controller:
-    """Normalise a design to a `FullStateController` or a `CompensatorController`.
-
-    Arguments:
-        design: a controller already; a `FullStateDesign` or anything with a gain
-            ``K`` (full state); a compensator design result with ``G`` (or ``N``
-            and ``P_w``) and a ``structure`` (or ``problem.structure``); or a
-            gain array G together with ``structure``.
-        structure: the `CompensatorStructure` when ``design`` does not carry it.
-
-    Returns:
-        The controller pytree.
-    """
-    if isinstance(design, (FullStateController, CompensatorController)):
-        return design
-    if structure is None:
-        structure = getattr(design, "structure", None)
-        if structure is None and hasattr(design, "problem"):
-            structure = getattr(design.problem, "structure", None)
-    if hasattr(design, "G") or hasattr(design, "P_w") or (structure is not None and not hasattr(design, "K")):
-        if hasattr(design, "G"):
-            G = design.G
-        elif hasattr(design, "P_w"):
-            G = np.concatenate([np.asarray(design.N), np.asarray(design.P_w)], axis=1)
-        else:
-            G = design
-        if structure is None:
-            raise ValueError("a compensator design needs its CompensatorStructure (pass structure=...)")
-        if isinstance(structure, tuple):
-            structure = CompensatorStructure(structure)
-        return CompensatorController(jnp.asarray(G, dtype=jnp.float64), structure)
-    if hasattr(design, "K"):
-        return FullStateController(jnp.asarray(design.K, dtype=jnp.float64))
-    raise ValueError(
-        f"cannot read a design from {type(design).__name__}: expected a FullStateDesign (K) or a compensator (G, structure)"
-    )
 
 
 # --------------------------------------------------------------------------- results
@@ -270,7 +175,7 @@ def check_grid(name: str, values, *, positive: bool = False, nonnegative: bool =
     return arr
 
 
-def check_nominal_stability(controller: Controller, plant: FastSubsystem, what: str = "the nominal point") -> float:
+def check_nominal_stability(controller: FastGain, plant: FastSubsystem, what: str = "the nominal point") -> float:
     """Raise ValueError unless the controller stabilises the plant (numpy, eager); returns the spectral abscissa."""
     controller.check_plant(plant)
     A_cl = np.asarray(controller.closed_loop(FastSubsystem(*(jnp.asarray(m) for m in plant))))
@@ -311,13 +216,6 @@ def plant_modes(eigenvalues: Complex[Array, " n"], eigenvectors: Complex[Array, 
     return zeta[order], w[order]
 
 
-def _loop_matrices(plant: FastSubsystem, controller: Controller):
-    """(A_L, B_L, C_L) of L(s) = C_L (sI - A_L)^-1 B_L, the loop broken at the plant input (`jflex.design`)."""
-    if isinstance(controller, FullStateController):
-        return loop_state_space(plant, controller.K)
-    return loop_state_space(plant, controller.structure.split(controller.G), controller.structure)
-
-
 def _small_solve(M, rhs):
     """M^-1 rhs by Gaussian elimination with partial pivoting, unrolled over the (small) dimension.
 
@@ -343,7 +241,7 @@ def _small_solve(M, rhs):
 
 
 def _smallest_singular_value(loop, omega) -> Float[Array, ""]:
-    """sigma_min(I + L(j omega)) for the loop matrices of `_loop_matrices`, by a direct solve.
+    """sigma_min(I + L(j omega)) for the loop matrices (A_L, B_L, C_L) of `jflex.FastGain.loop_state_space`, by a direct solve.
 
     The same quantity as the last column of `jflex.design.return_difference_sigma`
     (tests check the equality); for two inputs the SVD of T = I + L is replaced by
@@ -443,9 +341,9 @@ def _sigma_min_over_frequency(modal: _ModalSensitivity, loop, log_omegas):
     return direct, omega, check
 
 
-def _loop_point(plant: FastSubsystem, controller: Controller, log_omegas) -> dict:
+def _loop_point(plant: FastSubsystem, controller: FastGain, log_omegas) -> dict:
     """All the sweep's numbers for one plant and a fixed controller (one batch element)."""
-    loop = _loop_matrices(plant, controller)
+    loop = controller.loop_state_space(plant)
     A_cl = controller.closed_loop(plant)  # = A_L - B_L C_L
     eigenvalues, left, right = jax.lax.linalg.eig(A_cl, compute_left_eigenvectors=True)
     n_plant = plant.A.shape[0]
@@ -538,8 +436,9 @@ def sweep(
         params: the arm (`ArmParams` or `ArmModel`) whose fast subsystem (eq. 14b)
             is closed with the design at every q2.
         q2_grid: 1-D array of joint-2 angles, rad (finite).
-        design: a `FullStateDesign` (or anything with ``K``), a compensator
-            result (``G`` or ``N``, ``P_w``, with its structure), or a controller.
+        design: the fixed fast gain: a `jflex.FastGain`, or what `jflex.fast_gain`
+            makes one from (a `FullStateDesign`, a `CompensatorDesign`, a gain
+            array with ``structure``).
         structure: the `CompensatorStructure` if the design does not carry it.
         nominal_q2: the configuration the design must stabilise (checked eagerly).
         frequencies: the frequency grid (rad per unit tau) for sigma_min, default
@@ -557,7 +456,7 @@ def sweep(
             design that does not stabilise the nominal point (before compiling).
     """
     q2 = check_grid("q2_grid", q2_grid)
-    controller = as_controller(design, structure)
+    controller = fast_gain(design, structure)
     model = arm_model(params)
     check_nominal_stability(controller, fast_subsystem(model, float(nominal_q2)), f"q2 = {nominal_q2}")
     log_w = _log_frequencies(frequencies)
@@ -607,7 +506,7 @@ def sweep_parameters(
         "payload_masses", [float(params.payload_mass)] if payload_masses is None else payload_masses, nonnegative=True
     )
     scales = check_grid("stiffness_scales", [1.0] if stiffness_scales is None else stiffness_scales, positive=True)
-    controller = as_controller(design, structure)
+    controller = fast_gain(design, structure)
     check_nominal_stability(controller, fast_subsystem(params, float(nominal_q2)), f"q2 = {nominal_q2}")
     mu_design = two_time_scale(params, float(nominal_q2)).mu
     log_w = _log_frequencies(frequencies)
@@ -625,7 +524,7 @@ def sweep_parameters(
     return _result(out, controller.kind, q2=Q2, payload_mass=PM, stiffness_scale=SC)
 
 
-def _direct_fallback(out: dict, plant_at, controller: Controller, log_omegas) -> dict:
+def _direct_fallback(out: dict, plant_at, controller: FastGain, log_omegas) -> dict:
     """Recompute sigma_min by direct solves where the modal evaluation is not trusted (eager, numpy).
 
     Arguments:
@@ -643,10 +542,7 @@ def _direct_fallback(out: dict, plant_at, controller: Controller, log_omegas) ->
     limits = (MODAL_CONDITION_MAX, MODAL_BIORTHOGONALITY_MAX, MODAL_CHECK_RTOL)
     trusted = np.logical_and.reduce([d <= limit for d, limit in zip(diagnostics, limits)])  # NaN: not trusted
     out["modal_fallback"] = ~trusted
-    if isinstance(controller, FullStateController):
-        gains, structure = controller.K, None
-    else:
-        gains, structure = controller.structure.split(controller.G), controller.structure
+    gains, structure = controller.loop_arguments()
     omegas = np.exp(np.asarray(log_omegas))
     for i in np.flatnonzero(~trusted):
         sigma, omega = min_sigma_over_frequency(plant_at(i), gains, structure=structure, omegas=omegas)

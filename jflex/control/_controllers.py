@@ -38,6 +38,7 @@ mu, K, M11s, f1s and z_s are taken from that model.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import equinox as eqx
@@ -59,6 +60,7 @@ from ..model import (
     two_time_scale,
 )
 from ..model import paper as _paper
+from ._fast_gain import COMPENSATOR, FULL_STATE, FastGain, fast_gain
 from ._trajectory import ReferenceTrajectory
 
 
@@ -182,34 +184,43 @@ class SlowControl(AbstractController):
         u_s = ts.M11s @ v + f1s
         return u_s, v, ts.z_s(f1s, f2s, u_s), ts.mu
 
-    def output(self, model, t, theta, theta_dot, state):
-        del state
+    def fast_variables(self, model: ArmModel, t, theta, theta_dot, zs_rate: str = "neglect"):
+        """The slow torque and the fast variables at a sample, with the controller's model.
+
+        Arguments:
+            model: the plant (the controller computes with `controller_model` of it).
+            t: time, s; theta, theta_dot: (6,) coordinates and rates.
+            zs_rate: "slow_model": dz_f/dt = K d_dot - dz_s/dt, the rate of z_s
+                along the slow model's motion (module docstring); "neglect":
+                dz_f/dt = K d_dot.
+
+        Returns:
+            (u_s, z_s, z_f, z_f_dot, mu): slow torque (eq. 12), quasi-steady elastic
+            forces (eq. 7), fast variables z_f = K d - z_s (eq. 10), their rate
+            dz_f/dt, perturbation parameter mu.
+        """
         cm = self.controller_model(model)
         q, q_dot = theta[:N_JOINTS], theta_dot[:N_JOINTS]
-        u_s, _, z_s, _ = self.slow_law(cm, t, q, q_dot)
-        z_f = cm.stiffness_matrix @ theta[N_JOINTS:] - z_s
+        K = cm.stiffness_matrix
+        if zs_rate == "slow_model":
+            v = self.commanded_acceleration(t, q, q_dot)
+
+            def z_s_of(t_, q_, q_dot_):
+                u_s_, _, z_s_, mu_ = self.slow_law(cm, t_, q_, q_dot_)
+                return z_s_, (u_s_, mu_)
+
+            z_s, dz_s, (u_s, mu) = jax.jvp(z_s_of, (t, q, q_dot), (jnp.ones_like(t), q_dot, v), has_aux=True)
+        else:
+            u_s, _, z_s, mu = self.slow_law(cm, t, q, q_dot)
+            dz_s = jnp.zeros(4)
+        z_f = K @ theta[N_JOINTS:] - z_s
+        z_f_dot = K @ theta_dot[N_JOINTS:] - dz_s
+        return u_s, z_s, z_f, z_f_dot, mu
+
+    def output(self, model, t, theta, theta_dot, state):
+        del state
+        u_s, z_s, z_f, _, _ = self.fast_variables(model, t, theta, theta_dot)
         return ControlSignals(u_s, u_s, jnp.zeros(2), z_f, z_s)
-
-
-def _fast_variables(slow: SlowControl, model: ArmModel, t, theta, theta_dot, zs_rate: str):
-    """u_s, z_s, z_f, dz_f/dt and mu at a sample (controller's model)."""
-    cm = slow.controller_model(model)
-    q, q_dot = theta[:N_JOINTS], theta_dot[:N_JOINTS]
-    K = cm.stiffness_matrix
-    if zs_rate == "slow_model":
-        v = slow.commanded_acceleration(t, q, q_dot)
-
-        def z_s_of(t_, q_, q_dot_):
-            u_s_, _, z_s_, mu_ = slow.slow_law(cm, t_, q_, q_dot_)
-            return z_s_, (u_s_, mu_)
-
-        z_s, dz_s, (u_s, mu) = jax.jvp(z_s_of, (t, q, q_dot), (jnp.ones_like(t), q_dot, v), has_aux=True)
-    else:
-        u_s, _, z_s, mu = slow.slow_law(cm, t, q, q_dot)
-        dz_s = jnp.zeros(4)
-    z_f = K @ theta[N_JOINTS:] - z_s
-    z_f_dot = K @ theta_dot[N_JOINTS:] - dz_s
-    return u_s, z_s, z_f, z_f_dot, mu
 
 
 _ZS_RATES = ("slow_model", "neglect")
@@ -223,27 +234,30 @@ class CompositeFullStateControl(AbstractController):
 
     Attributes:
         slow: the `SlowControl` (eq. 12-13).
-        K_f: (2, 8) the fast gain [K_Pf K_Df] of the LQR design (u_f = -K_f x).
+        fast: the full-state `FastGain` K_f = [K_Pf K_Df] (2, 8) of the LQR design
+            (u_f = -K_f x); a (2, 8) array or a `FullStateDesign` is converted with
+            `fast_gain`.
         zs_rate: "slow_model" (default: subtract the rate of z_s along the slow
             model's motion) or "neglect" (dz_f/dt = K d_dot). Static.
     """
 
     slow: SlowControl
-    K_f: Float[Array, "2 8"]
-    zs_rate: str = eqx.field(static=True)
+    fast: FastGain = eqx.field(converter=fast_gain)
+    zs_rate: str = eqx.field(static=True, default="slow_model")
 
-    def __init__(self, slow: SlowControl, K_f, zs_rate: str = "slow_model"):
-        if zs_rate not in _ZS_RATES:
-            raise ValueError(f"zs_rate must be one of {_ZS_RATES}, got {zs_rate!r}")
-        self.slow = slow
-        self.K_f = _as_gain(K_f, (2, 8), "K_f")
-        self.zs_rate = zs_rate
+    def __check_init__(self):
+        if self.zs_rate not in _ZS_RATES:
+            raise ValueError(f"zs_rate must be one of {_ZS_RATES}, got {self.zs_rate!r}")
+        if self.fast.is_compensator:
+            raise ValueError("CompositeFullStateControl needs a full-state gain K_f, got a compensator")
+        if self.fast.K.shape != (2, 8):
+            raise ValueError(f"K_f must have shape (2, 8), got {self.fast.K.shape}")
 
     def output(self, model, t, theta, theta_dot, state):
         del state
-        u_s, z_s, z_f, z_f_dot, mu = _fast_variables(self.slow, model, t, theta, theta_dot, self.zs_rate)
+        u_s, z_s, z_f, z_f_dot, mu = self.slow.fast_variables(model, t, theta, theta_dot, self.zs_rate)
         x = jnp.concatenate([z_f, jnp.sqrt(mu) * z_f_dot])
-        u_f = -self.K_f @ x
+        u_f = -self.fast.K @ x
         return ControlSignals(u_s + u_f, u_s, u_f, z_f, z_s)
 
 
@@ -256,46 +270,48 @@ class CompositeOutputControl(AbstractController):
 
     Attributes:
         slow: the `SlowControl`.
-        H0: (2, p) compensator output matrix (eq. 18).
-        P0: (p, p) shift matrix (eq. 19).
-        N: (p, 4) gain on y = z_f (eq. 17c).
-        P_w: (p, 2) gain on u_t (eq. 17c).
+        fast: the compensator `FastGain` (G = [N P_w] with N (p, 4), P_w (p, 2), and
+            its `CompensatorStructure` giving H0, P0 of eq. 18-19); a
+            `CompensatorDesign` is converted with `fast_gain`.
         Ad, Bd: the discretised compensator w_{k+1} = Ad w_k + Bd z_f,k (None until
             `discretise` is called; `jflex.simulate` calls it).
         dt: the sampling period Ad and Bd were computed for (static; None before).
     """
 
     slow: SlowControl
-    H0: Float[Array, "2 p"]
-    P0: Float[Array, "p p"]
-    N: Float[Array, "p 4"]
-    P_w: Float[Array, "p 2"]
+    fast: FastGain = eqx.field(converter=fast_gain)
     Ad: Float[Array, "p p"] | None = None
     Bd: Float[Array, "p 4"] | None = None
     dt: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        p = self.P0.shape[0]
-        shapes = {"H0": (2, p), "P0": (p, p), "N": (p, 4), "P_w": (p, 2)}
-        for name, shape in shapes.items():
-            if getattr(self, name).shape != shape:
-                raise ValueError(f"{name} must have shape {shape} (p = {p}), got {getattr(self, name).shape}")
+        if not self.fast.is_compensator:
+            raise ValueError("CompositeOutputControl needs a compensator gain (G and its CompensatorStructure)")
+        p = self.order
+        for name, shape in {"N": (p, 4), "P_w": (p, 2)}.items():
+            if getattr(self.fast, name).shape != shape:
+                raise ValueError(f"{name} must have shape {shape} (p = {p}), got {getattr(self.fast, name).shape}")
 
     @property
     def order(self) -> int:
         """The compensator order p."""
-        return self.P0.shape[0]
+        return self.fast.order
 
     def tau_matrices(self):
         """(F, G): dw/dtau = F w + G y with F = P0 - P_w H0, G = -N (eq. 17 closed on u_t)."""
-        return self.P0 - self.P_w @ self.H0, -self.N
+        F, N_in, _ = self.fast.compensator_matrices()
+        return F, N_in
 
     def init_state(self, model):
         del model
         return jnp.zeros(self.order)
 
+    def _mu(self, model):
+        """The controller model's perturbation parameter mu (at q2 = 0), the tau = t / sqrt(mu) of the design."""
+        return two_time_scale(self.slow.controller_model(model), 0.0).mu
+
     def discretise(self, model, dt):
-        mu = two_time_scale(self.slow.controller_model(model), 0.0).mu
+        mu = self._mu(model)
         F, G = self.tau_matrices()
         p = self.order
         scale = 1.0 / jnp.sqrt(mu)
@@ -304,16 +320,13 @@ class CompositeOutputControl(AbstractController):
         return dataclasses.replace(self, Ad=E[:p, :p], Bd=E[:p, p:], dt=float(dt))
 
     def output(self, model, t, theta, theta_dot, state):
-        cm = self.slow.controller_model(model)
-        q, q_dot = theta[:N_JOINTS], theta_dot[:N_JOINTS]
-        u_s, _, z_s, _ = self.slow.slow_law(cm, t, q, q_dot)
-        z_f = cm.stiffness_matrix @ theta[N_JOINTS:] - z_s
-        u_f = -self.H0 @ state
+        u_s, z_s, z_f, _, _ = self.slow.fast_variables(model, t, theta, theta_dot)
+        u_f = -self.fast.structure.H0() @ state
         return ControlSignals(u_s + u_f, u_s, u_f, z_f, z_s)
 
     def rate(self, model, t, theta, theta_dot, state):
         signals = self.output(model, t, theta, theta_dot, state)
-        mu = two_time_scale(self.slow.controller_model(model), 0.0).mu
+        mu = self._mu(model)
         F, G = self.tau_matrices()
         return (F @ state + G @ signals.z_f) / jnp.sqrt(mu)
 
@@ -326,50 +339,20 @@ class CompositeOutputControl(AbstractController):
 # --------------------------------------------------------------------------- fast designs
 
 
-class FastDesign(eqx.Module):
-    """The fast-control gains used by the composite controllers (fast time scale tau).
-
-    Attributes:
-        K_f: (2, 8) full-state LQR gain, u_f = -K_f (z_f, dz_f/dtau) (eq. 15).
-        H0, P0, N, P_w: the compensator of eq. (17) (None when there is none).
-        source: where the gains come from, e.g. "model" or "paper" (static).
-    """
-
-    K_f: Float[Array, "2 8"]
-    H0: Float[Array, "2 p"] | None = None
-    P0: Float[Array, "p p"] | None = None
-    N: Float[Array, "p 4"] | None = None
-    P_w: Float[Array, "p 2"] | None = None
-    source: str = eqx.field(static=True, default="user")
-
-    @property
-    def has_compensator(self) -> bool:
-        return self.N is not None
-
-
-#: Compensator options of the simulations: rho = 1e-2 (not the paper's 1e-6) and every
-#: closed-loop pole of the fast design within |lambda| <= 1000 (tau scale; about the
-#: Nyquist frequency of the 1 ms sampling, pi sqrt(mu) / 1 ms = 705 for mu = 0.0503),
-#: observability indices (1, 3), margin 0.01. Why: designed at q2 = 0 on the model's
-#: own fast subsystem, every rho = 1e-6 compensator tried (obs_indices (1, 3) or (2, 2),
-#: with or without the bandwidth bound; gains 1e4 to 1e6) and rho = 1e-4, 1e-3 makes
-#: the full nonlinear arm's closed loop *unstable* somewhere on the manoeuvre: on the
-#: paper_mu arm the (1, 3) one already at q2 = 0 (spectral abscissa +0.39 1/s, the
-#: 51 rad/s mode: the O(sqrt(mu)) coupling with the slow control, which the fast
-#: subsystem neglects, exceeds its margin), the (2, 2) ones at q2 = -pi/2 (abscissa +4
-#: to +15 1/s; stable only near q2 = 0). With rho = 1e-2 the loop linearised at rest
-#: is stable at every q2 in [-pi/2, 0] (abscissa -0.045 to -0.057 1/s), continuous and
-#: sampled at 1 ms (spectral radius 0.99995). Less loop-transfer recovery, more robustness.
-#: One start, one run (no multi-start, no polish, no active-set phase): the design the simulations
-#: were checked with. The active-set phase would carry it onto its constraints (its KKT point on the
-#: margin and the bound), and that point is less robust along the manoeuvre: on the paper_mu arm the
-#: loops linearised at rest along the path have a spectral abscissa up to +0.135 1/s (sampled spectral
-#: radius 1.00013) at its start, where those of the interior end point stay at or below -0.047 1/s.
+#: Compensator options of the simulations: obs_indices (1, 3), rho = 1e-2 (not the paper's 1e-6),
+#: margin 0.01 and every closed-loop pole of the fast design within |lambda| <= 1000 (tau scale;
+#: near the Nyquist frequency pi sqrt(mu) / h of the sampling period h); one start, one run (no
+#: multi-start, no polish, no active-set phase). Why: the rho = 1e-6 designs (and rho = 1e-4, 1e-3)
+#: make the full nonlinear arm's closed loop unstable somewhere on the manoeuvre (the O(sqrt(mu))
+#: coupling with the slow control, which the fast subsystem neglects, exceeds their margin), and the
+#: active-set phase's end point on the margin and the bound is less robust along the manoeuvre than
+#: the interior end point; less loop-transfer recovery, more robustness. The README and the report's
+#: ``compensator_choice`` give the numbers.
 SIMULATION_COMPENSATOR = dict(obs_indices=(1, 3), rho=1e-2, max_pole_magnitude=1000.0, rho_continuation=False,
                               starts=1, polish=False, active_set=False)
 
 
-def fast_design(system: FastSubsystem, compensator: bool = True, source: str = "user", **compensator_options) -> FastDesign:
+def fast_design(system: FastSubsystem, compensator: bool = True, **compensator_options) -> dict[str, FastGain]:
     """The paper's fast design on a fast subsystem: LQR (eq. 15) and the LTR compensator (eq. 17-27).
 
     Arguments:
@@ -377,26 +360,29 @@ def fast_design(system: FastSubsystem, compensator: bool = True, source: str = "
         compensator: also design the fixed-order compensator (with
             `jflex.design_compensator` on the paper's LTR problem of eq. 24-27,
             options `SIMULATION_COMPENSATOR` unless overridden).
-        source: a label kept in the result.
         **compensator_options: ``obs_indices`` and ``rho`` for the LTR problem,
             the rest for `design_compensator` (e.g. ``max_pole_magnitude``,
             iteration budgets); `SIMULATION_COMPENSATOR` supplies obs_indices, rho
             and max_pole_magnitude unless given (see there why).
 
     Returns:
-        A `FastDesign`.
+        {"full_state": FastGain, "compensator": FastGain} (no "compensator" entry
+        when ``compensator`` is False), the argument ``design`` of `paper_controllers`.
+
+    Raises:
+        RuntimeError: the compensator design did not converge to a stabilising gain.
     """
     from ..design import full_state_design
 
-    K = full_state_design(system).K
-    if not compensator:
-        return FastDesign(K_f=K, source=source)
-    H0, P0, N, P_w = _design_compensator(system, K, **{**SIMULATION_COMPENSATOR, **compensator_options})
-    return FastDesign(K_f=K, H0=H0, P0=P0, N=N, P_w=P_w, source=source)
+    gains = {FULL_STATE: FastGain.full_state(full_state_design(system).K)}
+    if compensator:
+        gains[COMPENSATOR] = _design_compensator(system, gains[FULL_STATE].K,
+                                                 **{**SIMULATION_COMPENSATOR, **compensator_options})
+    return gains
 
 
-def _design_compensator(system: FastSubsystem, K, obs_indices=None, rho=None, **design_options):
-    """The compensator (H0, P0, N, P_w) of the LTR design (`jflex.ltr_problem`, `jflex.design_compensator`).
+def _design_compensator(system: FastSubsystem, K, obs_indices=None, rho=None, **design_options) -> FastGain:
+    """The compensator of the LTR design (`jflex.ltr_problem`, `jflex.design_compensator`).
 
     Raises ``RuntimeError`` if the design did not converge to a stabilising gain.
     """
@@ -410,13 +396,12 @@ def _design_compensator(system: FastSubsystem, K, obs_indices=None, rho=None, **
     result = design_compensator(problem, **design_options)
     if not np.isfinite(result.cost) or not result.spectral_abscissa < 0:
         raise RuntimeError(f"the compensator design failed: {result.message}")
-    structure = problem.structure
-    return structure.H0(), structure.P0(), jnp.asarray(result.N), jnp.asarray(result.P_w)
+    return fast_gain(result)
 
 
 def paper_controllers(
     params: ArmParams | ArmModel,
-    design: FastDesign | str | None = None,
+    design: Mapping[str, FastGain] | FastGain | str | None = None,
     reference: ReferenceTrajectory | None = None,
     zs_rate: str = "slow_model",
 ) -> dict[str, AbstractController]:
@@ -429,14 +414,15 @@ def paper_controllers(
             fast subsystem at q2 = 0 (`fast_design`); "paper" designs them on the
             printed H'22s, H'21s (`paper_fast_subsystem`; applied to the jflex
             model this is a mismatch, the model does not reproduce the printed
-            matrices); or a `FastDesign`. Without a compensator in the design the
-            ``composite_output`` entry is left out.
+            matrices); or what `fast_design` returns, {"full_state": FastGain,
+            "compensator": FastGain} (either may be left out), or one `FastGain`.
         reference: the reference trajectory (default: the Section-4 manoeuvre).
         zs_rate: how the full-state law forms dz_f/dt (see
             `CompositeFullStateControl`).
 
     Returns:
-        dict with keys ``slow``, ``composite_full_state`` and ``composite_output``.
+        dict with key ``slow``, ``composite_full_state`` for a full-state gain and
+        ``composite_output`` for a compensator.
     """
     model = arm_model(params)
     if design is None or isinstance(design, str):
@@ -446,15 +432,16 @@ def paper_controllers(
         elif name == "paper":
             system = paper_fast_subsystem()
         else:
-            raise ValueError(f"design must be None, 'model', 'paper' or a FastDesign, got {design!r}")
-        design = fast_design(system, source=name)
-    if not isinstance(design, FastDesign):
-        raise ValueError(f"design must be None, 'model', 'paper' or a FastDesign, got {type(design).__name__}")
+            raise ValueError(f"design must be None, 'model', 'paper', a FastGain or a dict of them, got {design!r}")
+        design = fast_design(system)
+    gains = {design.kind: design} if isinstance(design, FastGain) else dict(design) if isinstance(design, Mapping) else None
+    if gains is None or any(not isinstance(g, FastGain) or g.kind != k for k, g in gains.items()):
+        raise ValueError("design must be None, 'model', 'paper', a FastGain or a dict {kind: FastGain} as "
+                         f"fast_design returns, got {design!r}")
     slow = SlowControl(reference=reference)
-    controllers: dict[str, AbstractController] = {
-        "slow": slow,
-        "composite_full_state": CompositeFullStateControl(slow, design.K_f, zs_rate=zs_rate),
-    }
-    if design.has_compensator:
-        controllers["composite_output"] = CompositeOutputControl(slow, design.H0, design.P0, design.N, design.P_w)
+    controllers: dict[str, AbstractController] = {"slow": slow}
+    if FULL_STATE in gains:
+        controllers["composite_full_state"] = CompositeFullStateControl(slow, gains[FULL_STATE], zs_rate=zs_rate)
+    if COMPENSATOR in gains:
+        controllers["composite_output"] = CompositeOutputControl(slow, gains[COMPENSATOR])
     return controllers

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..control import (
     SIMULATION_COMPENSATOR,
-    FastDesign,
+    FastGain,
     ReferenceTrajectory,
     fast_design,
     paper_controllers,
@@ -60,12 +60,12 @@ def _progress(iterable, enabled, total=None, desc=None):
     return tqdm(iterable, total=total, desc=desc)
 
 
-def _design(system, quick: bool, source: str) -> FastDesign:
+def _design(system, quick: bool) -> dict[str, FastGain]:
     budget = dict(max_iterations=100, max_inner=20) if quick else dict(max_iterations=400, max_inner=40)
-    return fast_design(system, source=source, **budget)
+    return fast_design(system, **budget)
 
 
-def default_designs(quick: bool = False, params: ArmParams | None = None) -> dict[str, FastDesign]:
+def default_designs(quick: bool = False, params: ArmParams | None = None) -> dict[str, dict[str, FastGain]]:
     """The fast designs of the simulation section, keyed "model" and "paper".
 
     "model": LQR and LTR compensator on the model's fast subsystem at q2 = 0 (the
@@ -77,13 +77,14 @@ def default_designs(quick: bool = False, params: ArmParams | None = None) -> dic
         params: the arm whose fast subsystem gives the "model" design (default paper_mu).
 
     Returns:
-        dict of `FastDesign`.
+        {"model": gains, "paper": gains}, each the {"full_state": FastGain,
+        "compensator": FastGain} of `jflex.fast_design`.
     """
     params = ArmParams.paper_mu() if params is None else params
     model = arm_model(params)
     return {
-        "model": _design(fast_subsystem(model, 0.0), quick, "model"),
-        "paper": _design(paper_fast_subsystem(), quick, "paper"),
+        "model": _design(fast_subsystem(model, 0.0), quick),
+        "paper": _design(paper_fast_subsystem(), quick),
     }
 
 
@@ -191,7 +192,7 @@ def simulation_section(
     out_dir: str | None,
     quick: bool = False,
     progress: bool = True,
-    designs: dict[str, FastDesign] | None = None,
+    designs: dict[str, dict[str, FastGain]] | None = None,
     t_final: float = 8.0,
 ) -> dict:
     """Run the Section-4 simulations on both arms, write the figures, return the report section.
@@ -249,12 +250,13 @@ def simulation_section(
         "manoeuvre (spectral abscissa +0.39 1/s at q2 = 0 for (1, 3), up to +15 1/s at q2 = -pi/2 for (2, 2))",
         "quick": quick,
     }
-    for source, design in designs.items():
+    for source, gains in designs.items():
+        compensator = gains.get("compensator")
         section["fast_designs"][source] = {
-            "K_f": np.asarray(design.K_f).tolist(),
-            "has_compensator": design.has_compensator,
-            "N": None if design.N is None else np.asarray(design.N).tolist(),
-            "P_w": None if design.P_w is None else np.asarray(design.P_w).tolist(),
+            "K_f": np.asarray(gains["full_state"].K).tolist(),
+            "has_compensator": compensator is not None,
+            "N": None if compensator is None else np.asarray(compensator.N).tolist(),
+            "P_w": None if compensator is None else np.asarray(compensator.P_w).tolist(),
         }
     for arm, params in arms.items():
         model = arm_model(params)
