@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
 
 import jflex  # noqa: E402
-from jflex import _dynamics as _dyn  # noqa: E402
+from jflex.model import _dynamics as _dyn  # noqa: E402
 from jflex.control import fast_design, paper_controllers  # noqa: E402
 from jflex.report import write_csv  # noqa: E402
 from jflex.sim import simulate  # noqa: E402

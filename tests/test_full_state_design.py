@@ -14,7 +14,7 @@ import pytest
 import scipy.linalg as sl
 
 import jflex
-from jflex import _paper
+from jflex import paper as _paper
 from jflex.design import full_state_design
 
 GAIN_RTOL = 0.01

@@ -16,15 +16,12 @@ import jflex
 import jflex.batch._sweep
 from jflex.batch import (
     DEFAULT_FREQUENCIES,
+    MODAL_CONDITION_MAX,
     SWEEP_CSV_COLUMNS,
+    ModalSensitivity,
+    scaled_fast_subsystem,
     sweep,
     sweep_parameters,
-)
-from jflex.batch._sweep import (
-    MODAL_CONDITION_MAX,
-    _ModalSensitivity,
-    _scaled_plant,
-    _smallest_singular_value,
 )
 from jflex.design import (
     CompensatorStructure,
@@ -102,21 +99,23 @@ def test_sweep_at_q2_zero_equals_single_point(full_state_sweep, compensator_swee
     np.testing.assert_allclose(compensator_sweep.sigma_min_frequency[I0], w, rtol=1e-2)
 
 
-def test_closed_form_singular_value_equals_robustness_svd(plant0, lqr0, compensator0):
-    # The 2x2 closed form used under vmap against the SVD of return_difference_sigma.
-    w = np.logspace(-2, 3, 7)
-    for ctrl in (FastGain.full_state(lqr0.K), compensator0):
-        arg, structure = ctrl.loop_arguments()
-        loop = ctrl.loop_state_space(plant0)
-        mine = np.asarray(jax.jit(jax.vmap(_smallest_singular_value, in_axes=(None, 0)))(loop, jnp.asarray(w)))
-        ref = np.asarray(return_difference_sigma(plant0, arg, w, structure=structure))[:, -1]
-        np.testing.assert_allclose(mine, ref, rtol=1e-10)
+def test_closed_form_singular_value_equals_robustness_svd(full_state_sweep, compensator_sweep, paper_mu_model, lqr0,
+                                                          compensator0):
+    # sigma_min of the sweep is recomputed at its minimising frequency by a direct solve (the 2x2 closed form,
+    # under vmap): the same number as the SVD of return_difference_sigma (jflex.design) at that frequency.
+    for result, ctrl in ((full_state_sweep, FastGain.full_state(lqr0.K)), (compensator_sweep, compensator0)):
+        controller, structure = ctrl.loop_arguments()
+        for i, q2 in enumerate(Q2_GRID):
+            plant = jflex.fast_subsystem(paper_mu_model, float(q2))
+            ref = np.asarray(return_difference_sigma(plant, controller, [result.sigma_min_frequency[i]],
+                                                     structure=structure))[0, -1]
+            np.testing.assert_allclose(result.sigma_min[i], ref, rtol=1e-10)
 
 
 def _modal(ctrl, plant):
     loop = ctrl.loop_state_space(plant)
     eigenvalues, left, right = jax.lax.linalg.eig(ctrl.closed_loop(plant), compute_left_eigenvectors=True)
-    return _ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
+    return ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
 
 
 def test_modal_sensitivity_equals_direct_svd(plant0, lqr0, compensator0):
@@ -139,7 +138,7 @@ def test_modal_guard_flags_a_near_defective_loop():
     # almost parallel, ||V|| ||V^-1|| ~ 1e10, so the modal evaluation must not be trusted there.
     A_cl = jnp.array([[-1.0, 1.0], [0.0, -1.0 - 1e-10]])
     eigenvalues, left, right = jax.lax.linalg.eig(A_cl, compute_left_eigenvectors=True)
-    modal = _ModalSensitivity.build(eigenvalues, left, right, jnp.eye(2), jnp.zeros((2, 2)))
+    modal = ModalSensitivity.build(eigenvalues, left, right, jnp.eye(2), jnp.zeros((2, 2)))
     assert float(modal.condition) > MODAL_CONDITION_MAX
 
 
@@ -222,8 +221,8 @@ def test_stiffness_scaling_speeds_up_the_plant(paper_mu_params):
     # NOTES.md: EI x c leaves H'22s, H'21s unchanged and divides mu by c, so in the design's time
     # scale the open-loop frequencies grow by sqrt(c).
     mu0 = jflex.two_time_scale(paper_mu_params, 0.0).mu
-    p1 = _scaled_plant(paper_mu_params, mu0, jnp.asarray(0.3), paper_mu_params.payload_mass, jnp.asarray(1.0))
-    p4 = _scaled_plant(paper_mu_params, mu0, jnp.asarray(0.3), paper_mu_params.payload_mass, jnp.asarray(4.0))
+    p1 = scaled_fast_subsystem(paper_mu_params, mu0, jnp.asarray(0.3), paper_mu_params.payload_mass, jnp.asarray(1.0))
+    p4 = scaled_fast_subsystem(paper_mu_params, mu0, jnp.asarray(0.3), paper_mu_params.payload_mass, jnp.asarray(4.0))
     w1 = np.sort(np.abs(np.linalg.eigvals(np.asarray(p1.A))))
     w4 = np.sort(np.abs(np.linalg.eigvals(np.asarray(p4.A))))
     np.testing.assert_allclose(w4, 2.0 * w1, rtol=1e-8)

@@ -13,12 +13,17 @@ from ._sharding import fingerprint as fingerprint
 from ._sharding import run_chunked as run_chunked
 from ._sharding import stack_pytrees as stack_pytrees
 from ._sweep import DEFAULT_FREQUENCIES as DEFAULT_FREQUENCIES
+from ._sweep import MODAL_BIORTHOGONALITY_MAX as MODAL_BIORTHOGONALITY_MAX
+from ._sweep import MODAL_CHECK_RTOL as MODAL_CHECK_RTOL
+from ._sweep import MODAL_CONDITION_MAX as MODAL_CONDITION_MAX
 from ._sweep import SWEEP_CSV_COLUMNS as SWEEP_CSV_COLUMNS
+from ._sweep import ModalSensitivity as ModalSensitivity
 from ._sweep import SweepResult as SweepResult
 from ._sweep import check_grid as check_grid
 from ._sweep import check_nominal_stability as check_nominal_stability
 from ._sweep import nominal_designs as nominal_designs
 from ._sweep import plant_modes as plant_modes
 from ._sweep import q2_grid_with_zero as q2_grid_with_zero
+from ._sweep import scaled_fast_subsystem as scaled_fast_subsystem
 from ._sweep import sweep as sweep
 from ._sweep import sweep_parameters as sweep_parameters

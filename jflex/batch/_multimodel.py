@@ -49,8 +49,8 @@ from ..model import paper as _paper
 from ._sharding import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
 from ._sweep import (
     SweepResult,
-    _scaled_plant,
     check_grid,
+    scaled_fast_subsystem,
     sweep,
 )
 
@@ -413,7 +413,7 @@ def multi_model_design(
     mu_design = two_time_scale(params, 0.0).mu
     problems = []
     for qi, pi in zip(q2, payload):
-        plant = _scaled_plant(params, mu_design, jnp.asarray(qi), jnp.asarray(pi), jnp.asarray(1.0))
+        plant = scaled_fast_subsystem(params, mu_design, jnp.asarray(qi), jnp.asarray(pi), jnp.asarray(1.0))
         if start is not None:
             start.check_plant(plant)
         problems.append(_problem_at(plant, structure.obs_indices, rho)[0])

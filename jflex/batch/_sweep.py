@@ -56,7 +56,7 @@ from ._sharding import batch_map, run_chunked
 DEFAULT_FREQUENCIES = np.logspace(-2, 3, 241)
 #: Golden-section steps of the local refinement of the minimising frequency (bracket shrinks 0.618^n).
 REFINE_STEPS = 40
-#: Guards of the modal evaluation of sigma_min (`_ModalSensitivity`). A point is recomputed by direct
+#: Guards of the modal evaluation of sigma_min (`ModalSensitivity`). A point is recomputed by direct
 #: solves (`jflex.design.min_sigma_over_frequency`) if ||V||_F ||V^-1||_F of the closed loop's
 #: eigenvectors exceeds MODAL_CONDITION_MAX (rounding amplified beyond ~1e-10), if V^-1 V differs from I by
 #: more than MODAL_BIORTHOGONALITY_MAX, or if the modal and the direct value at the minimising frequency
@@ -221,8 +221,7 @@ def _small_solve(M, rhs):
 
     Plain XLA operations instead of the LAPACK custom call of ``jnp.linalg.solve``:
     the batched LAPACK LU of the vmapped frequency grid hung in execution when the
-    batch was sharded over 2 host CPU devices (jax 0.10.2), and for n <= 12 the
-    unrolled elimination is as fast under vmap.
+    batch was sharded over 2 host CPU devices (jax 0.10.2).
     """
     n = M.shape[0]
     aug = jnp.concatenate([M, rhs], axis=1)
@@ -274,7 +273,7 @@ def _sigma_max_2x2(S):
     return jnp.sqrt(0.5 * (p + r) + jnp.sqrt(0.25 * (p - r) ** 2 + jnp.abs(q) ** 2))
 
 
-class _ModalSensitivity(eqx.Module):
+class ModalSensitivity(eqx.Module):
     """The sensitivity S(s) = (I + L(s))^-1 in the closed loop's modal coordinates.
 
     With A_cl = A_L - B_L C_L = V diag(lambda) V^-1, the push-through identity gives
@@ -297,7 +296,15 @@ class _ModalSensitivity(eqx.Module):
     biorthogonality: Float[Array, ""]
 
     @classmethod
-    def build(cls, eigenvalues, left, right, B_L, C_L) -> "_ModalSensitivity":
+    def build(cls, eigenvalues, left, right, B_L, C_L) -> "ModalSensitivity":
+        """From the closed loop's eigendecomposition and the loop's B_L, C_L.
+
+        Arguments:
+            eigenvalues: (n,) of A_cl = A_L - B_L C_L.
+            left, right: (n, n) left and right eigenvectors (columns), as
+                ``jax.lax.linalg.eig(A_cl, compute_left_eigenvectors=True)`` returns them.
+            B_L, C_L: the loop's input and output matrices.
+        """
         scale = jnp.sum(jnp.conj(left) * right, axis=0)  # w_k^H v_k
         V_inv = jnp.conj(left).T / scale[:, None]
         n = right.shape[0]
@@ -316,7 +323,7 @@ class _ModalSensitivity(eqx.Module):
         return jnp.where(jnp.isfinite(sigma), sigma, jnp.inf)
 
 
-def _sigma_min_over_frequency(modal: _ModalSensitivity, loop, log_omegas):
+def _sigma_min_over_frequency(modal: ModalSensitivity, loop, log_omegas):
     """min over omega of sigma_min(I + L(j omega)): a log grid, then golden section around the grid minimum.
 
     Grid and refinement use the modal evaluation; the value at the minimising
@@ -350,7 +357,7 @@ def _loop_point(plant: FastSubsystem, controller: FastGain, log_omegas) -> dict:
     damping, natural_frequencies = plant_modes(eigenvalues, right, n_plant)
     abscissa = jnp.max(jnp.real(eigenvalues))
     stable = abscissa < 0
-    modal = _ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
+    modal = ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
     sigma, sigma_frequency, check = _sigma_min_over_frequency(modal, loop, log_omegas)
     gm_low, gm_high, pm = _margins(sigma)
     nan = jnp.nan
@@ -377,8 +384,21 @@ def _q2_kernel(q2, static):
     return _loop_point(fast_subsystem(model, q2), controller, log_omegas)
 
 
-def _scaled_plant(nominal: ArmParams, mu_design, q2, payload_mass, stiffness_scale) -> FastSubsystem:
-    """The fast subsystem of the varied arm, in the design's time scale (module docstring)."""
+def scaled_fast_subsystem(nominal: ArmParams, mu_design, q2, payload_mass, stiffness_scale) -> FastSubsystem:
+    """The fast subsystem (eq. 14b) of a varied arm, in the time scale of the design's arm.
+
+    The arm is ``nominal`` with the payload mass replaced and both EI multiplied by
+    ``stiffness_scale``; with its own mu, d^2 z / dtau^2 = (mu_design / mu) (-H'22s z + H'21s u)
+    in the design's tau = t / sqrt(mu_design) (module docstring).
+
+    Arguments:
+        nominal: the design's `ArmParams`.
+        mu_design: the design's perturbation parameter mu0.
+        q2: joint-2 angle, rad; payload_mass: kg; stiffness_scale: the EI factor (> 0).
+
+    Returns:
+        The `FastSubsystem` with H'22s and H'21s scaled by mu_design / mu.
+    """
     params = nominal.replace(payload_mass=payload_mass).scale_stiffness(stiffness_scale)
     ts = two_time_scale(params, q2)
     speed = mu_design / ts.mu
@@ -387,7 +407,7 @@ def _scaled_plant(nominal: ArmParams, mu_design, q2, payload_mass, stiffness_sca
 
 def _parameter_kernel(point, static):
     nominal, mu_design, controller, log_omegas = static
-    plant = _scaled_plant(nominal, mu_design, point["q2"], point["payload_mass"], point["stiffness_scale"])
+    plant = scaled_fast_subsystem(nominal, mu_design, point["q2"], point["payload_mass"], point["stiffness_scale"])
     return _loop_point(plant, controller, log_omegas)
 
 
@@ -516,7 +536,7 @@ def sweep_parameters(
                f"sweep_parameters_{controller.kind}", devices, progress)
     out = _direct_fallback(
         out,
-        lambda i: _scaled_plant(params, mu_design, *(jnp.asarray(batched[k][i]) for k in batched)),
+        lambda i: scaled_fast_subsystem(params, mu_design, *(jnp.asarray(batched[k][i]) for k in batched)),
         controller,
         log_w,
     )
@@ -546,12 +566,10 @@ def _direct_fallback(out: dict, plant_at, controller: FastGain, log_omegas) -> d
     omegas = np.exp(np.asarray(log_omegas))
     for i in np.flatnonzero(~trusted):
         sigma, omega = min_sigma_over_frequency(plant_at(i), gains, structure=structure, omegas=omegas)
-        margins = margins_from_sigma(sigma)
         stable = bool(out["stable"][i])
         out["sigma_min"][i], out["sigma_min_frequency"][i] = sigma, omega
-        out["gain_margin_low_db"][i] = float(margins["gain_margin_db"][0]) if stable else np.nan
-        out["gain_margin_high_db"][i] = float(margins["gain_margin_db"][1]) if stable else np.nan
-        out["phase_margin_deg"][i] = float(margins["phase_margin_deg"]) if stable else np.nan
+        for key, value in zip(("gain_margin_low_db", "gain_margin_high_db", "phase_margin_deg"), _margins(sigma)):
+            out[key][i] = float(value) if stable else np.nan
     return out
 
 
