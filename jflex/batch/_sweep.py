@@ -34,12 +34,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Complex, Float
 
+from ..control import FastGain, fast_gain
 from ..design import (
     CompensatorStructure,
-    loop_state_space,
     margins_from_sigma,
     min_sigma_over_frequency,
 )
+from ..linalg import golden_section_search
 from ..model import (
     ArmModel,
     ArmParams,
@@ -55,8 +56,7 @@ from ._sharding import batch_map, run_chunked
 DEFAULT_FREQUENCIES = np.logspace(-2, 3, 241)
 #: Golden-section steps of the local refinement of the minimising frequency (bracket shrinks 0.618^n).
 REFINE_STEPS = 40
-_GOLDEN = 0.5 * (np.sqrt(5.0) - 1.0)
-#: Guards of the modal evaluation of sigma_min (`_ModalSensitivity`). A point is recomputed by direct
+#: Guards of the modal evaluation of sigma_min (`ModalSensitivity`). A point is recomputed by direct
 #: solves (`jflex.design.min_sigma_over_frequency`) if ||V||_F ||V^-1||_F of the closed loop's
 #: eigenvectors exceeds MODAL_CONDITION_MAX (rounding amplified beyond ~1e-10), if V^-1 V differs from I by
 #: more than MODAL_BIORTHOGONALITY_MAX, or if the modal and the direct value at the minimising frequency
@@ -78,101 +78,6 @@ SWEEP_CSV_COLUMNS = (
     "phase_margin_deg",
     "stable",
 )
-
-
-# --------------------------------------------------------------------------- controllers
-
-
-class FullStateController(eqx.Module):
-    """The full-state fast control u_f = -K x (eq. 15), held fixed in a sweep.
-
-    Attributes:
-        K: (m, s) gain [K_Pf K_Df].
-    """
-
-    K: Float[Array, "m s"]
-
-    @property
-    def kind(self) -> str:
-        return "full_state"
-
-    def closed_loop(self, plant: FastSubsystem) -> Float[Array, "s s"]:
-        """A - B K."""
-        return plant.A - plant.B @ self.K
-
-    def check_plant(self, plant: FastSubsystem) -> None:
-        s, m = np.shape(plant.B)
-        if np.shape(self.K) != (m, s):
-            raise ValueError(f"the full-state gain K must be ({m}, {s}) for this plant, got {np.shape(self.K)}")
-
-
-class CompensatorController(eqx.Module):
-    """The fixed-order compensator of eq. (17) with gains G = [N P_w], held fixed in a sweep.
-
-    Attributes:
-        G: (p, r + m) gain [N P_w] of eq. (20e).
-        structure: the `CompensatorStructure` (H0, P0 of eq. 18-19), static.
-    """
-
-    G: Float[Array, "p q"]
-    structure: CompensatorStructure = eqx.field(static=True)
-
-    @property
-    def kind(self) -> str:
-        return "compensator"
-
-    def closed_loop(self, plant: FastSubsystem) -> Float[Array, "n n"]:
-        """A~ - B~ G C~ (eq. 20, 23) with the plant of this configuration and G fixed."""
-        A_aug, B_aug, C_aug = self.structure.augment(plant.A, plant.B, plant.C)
-        return A_aug - B_aug @ self.G @ C_aug
-
-    def check_plant(self, plant: FastSubsystem) -> None:
-        r, m, p = np.shape(plant.C)[0], np.shape(plant.B)[1], self.structure.order
-        if m != self.structure.n_inputs:
-            raise ValueError(f"the plant has {m} inputs, the compensator structure {self.structure.n_inputs}")
-        if np.shape(self.G) != (p, r + m):
-            raise ValueError(f"the compensator gain G must be ({p}, {r + m}) for this plant, got {np.shape(self.G)}")
-
-
-Controller = FullStateController | CompensatorController
-
-
-def as_controller(design: Any, structure: CompensatorStructure | None = None) -> Controller:
-    """Normalise a design to a `FullStateController` or a `CompensatorController`.
-
-    Arguments:
-        design: a controller already; a `FullStateDesign` or anything with a gain
-            ``K`` (full state); a compensator design result with ``G`` (or ``N``
-            and ``P_w``) and a ``structure`` (or ``problem.structure``); or a
-            gain array G together with ``structure``.
-        structure: the `CompensatorStructure` when ``design`` does not carry it.
-
-    Returns:
-        The controller pytree.
-    """
-    if isinstance(design, (FullStateController, CompensatorController)):
-        return design
-    if structure is None:
-        structure = getattr(design, "structure", None)
-        if structure is None and hasattr(design, "problem"):
-            structure = getattr(design.problem, "structure", None)
-    if hasattr(design, "G") or hasattr(design, "P_w") or (structure is not None and not hasattr(design, "K")):
-        if hasattr(design, "G"):
-            G = design.G
-        elif hasattr(design, "P_w"):
-            G = np.concatenate([np.asarray(design.N), np.asarray(design.P_w)], axis=1)
-        else:
-            G = design
-        if structure is None:
-            raise ValueError("a compensator design needs its CompensatorStructure (pass structure=...)")
-        if isinstance(structure, tuple):
-            structure = CompensatorStructure(structure)
-        return CompensatorController(jnp.asarray(G, dtype=jnp.float64), structure)
-    if hasattr(design, "K"):
-        return FullStateController(jnp.asarray(design.K, dtype=jnp.float64))
-    raise ValueError(
-        f"cannot read a design from {type(design).__name__}: expected a FullStateDesign (K) or a compensator (G, structure)"
-    )
 
 
 # --------------------------------------------------------------------------- results
@@ -270,7 +175,7 @@ def check_grid(name: str, values, *, positive: bool = False, nonnegative: bool =
     return arr
 
 
-def check_nominal_stability(controller: Controller, plant: FastSubsystem, what: str = "the nominal point") -> float:
+def check_nominal_stability(controller: FastGain, plant: FastSubsystem, what: str = "the nominal point") -> float:
     """Raise ValueError unless the controller stabilises the plant (numpy, eager); returns the spectral abscissa."""
     controller.check_plant(plant)
     A_cl = np.asarray(controller.closed_loop(FastSubsystem(*(jnp.asarray(m) for m in plant))))
@@ -311,48 +216,12 @@ def plant_modes(eigenvalues: Complex[Array, " n"], eigenvectors: Complex[Array, 
     return zeta[order], w[order]
 
 
-def _golden_refine(f, lo, hi, steps: int = REFINE_STEPS):
-    """Golden-section minimisation of a scalar function on [lo, hi]: fixed steps, one evaluation each (jit/vmap)."""
-
-    def body(_, state):
-        a, b, c, d, fc, fd = state
-        left = fc < fd  # the minimum lies in [a, d]
-        a, b = jnp.where(left, a, c), jnp.where(left, d, b)
-        x_new = jnp.where(left, b - _GOLDEN * (b - a), a + _GOLDEN * (b - a))
-        f_new = f(x_new)
-        c, d, fc, fd = (
-            jnp.where(left, x_new, d),
-            jnp.where(left, c, x_new),
-            jnp.where(left, f_new, fd),
-            jnp.where(left, fc, f_new),
-        )
-        return a, b, c, d, fc, fd
-
-    c = hi - _GOLDEN * (hi - lo)
-    d = lo + _GOLDEN * (hi - lo)
-    state = (lo, hi, c, d, f(c), f(d))
-    # Unrolled, not a fori_loop: a while loop in the vmapped, sharded kernel hung in execution with
-    # jax 0.10.2 on 2 host CPU devices (the single-device run was fine).
-    for i in range(steps):
-        state = body(i, state)
-    _, _, c, d, fc, fd = state
-    return jnp.where(fc < fd, c, d), jnp.minimum(fc, fd)
-
-
-def _loop_matrices(plant: FastSubsystem, controller: Controller):
-    """(A_L, B_L, C_L) of L(s) = C_L (sI - A_L)^-1 B_L, the loop broken at the plant input (`jflex.design`)."""
-    if isinstance(controller, FullStateController):
-        return loop_state_space(plant, controller.K)
-    return loop_state_space(plant, controller.structure.split(controller.G), controller.structure)
-
-
 def _small_solve(M, rhs):
     """M^-1 rhs by Gaussian elimination with partial pivoting, unrolled over the (small) dimension.
 
     Plain XLA operations instead of the LAPACK custom call of ``jnp.linalg.solve``:
     the batched LAPACK LU of the vmapped frequency grid hung in execution when the
-    batch was sharded over 2 host CPU devices (jax 0.10.2), and for n <= 12 the
-    unrolled elimination is as fast under vmap.
+    batch was sharded over 2 host CPU devices (jax 0.10.2).
     """
     n = M.shape[0]
     aug = jnp.concatenate([M, rhs], axis=1)
@@ -371,7 +240,7 @@ def _small_solve(M, rhs):
 
 
 def _smallest_singular_value(loop, omega) -> Float[Array, ""]:
-    """sigma_min(I + L(j omega)) for the loop matrices of `_loop_matrices`, by a direct solve.
+    """sigma_min(I + L(j omega)) for the loop matrices (A_L, B_L, C_L) of `jflex.FastGain.loop_state_space`, by a direct solve.
 
     The same quantity as the last column of `jflex.design.return_difference_sigma`
     (tests check the equality); for two inputs the SVD of T = I + L is replaced by
@@ -404,7 +273,7 @@ def _sigma_max_2x2(S):
     return jnp.sqrt(0.5 * (p + r) + jnp.sqrt(0.25 * (p - r) ** 2 + jnp.abs(q) ** 2))
 
 
-class _ModalSensitivity(eqx.Module):
+class ModalSensitivity(eqx.Module):
     """The sensitivity S(s) = (I + L(s))^-1 in the closed loop's modal coordinates.
 
     With A_cl = A_L - B_L C_L = V diag(lambda) V^-1, the push-through identity gives
@@ -427,7 +296,15 @@ class _ModalSensitivity(eqx.Module):
     biorthogonality: Float[Array, ""]
 
     @classmethod
-    def build(cls, eigenvalues, left, right, B_L, C_L) -> "_ModalSensitivity":
+    def build(cls, eigenvalues, left, right, B_L, C_L) -> "ModalSensitivity":
+        """From the closed loop's eigendecomposition and the loop's B_L, C_L.
+
+        Arguments:
+            eigenvalues: (n,) of A_cl = A_L - B_L C_L.
+            left, right: (n, n) left and right eigenvectors (columns), as
+                ``jax.lax.linalg.eig(A_cl, compute_left_eigenvectors=True)`` returns them.
+            B_L, C_L: the loop's input and output matrices.
+        """
         scale = jnp.sum(jnp.conj(left) * right, axis=0)  # w_k^H v_k
         V_inv = jnp.conj(left).T / scale[:, None]
         n = right.shape[0]
@@ -446,7 +323,7 @@ class _ModalSensitivity(eqx.Module):
         return jnp.where(jnp.isfinite(sigma), sigma, jnp.inf)
 
 
-def _sigma_min_over_frequency(modal: _ModalSensitivity, loop, log_omegas):
+def _sigma_min_over_frequency(modal: ModalSensitivity, loop, log_omegas):
     """min over omega of sigma_min(I + L(j omega)): a log grid, then golden section around the grid minimum.
 
     Grid and refinement use the modal evaluation; the value at the minimising
@@ -462,7 +339,7 @@ def _sigma_min_over_frequency(modal: _ModalSensitivity, loop, log_omegas):
     n = log_omegas.shape[0]
     lo = log_omegas[jnp.maximum(i - 1, 0)]
     hi = log_omegas[jnp.minimum(i + 1, n - 1)]
-    log_w, s = _golden_refine(modal.sigma_min, lo, hi)
+    log_w, s = golden_section_search(modal.sigma_min, lo, hi, REFINE_STEPS)
     better = s < sig[i]
     log_w, s = jnp.where(better, log_w, log_omegas[i]), jnp.where(better, s, sig[i])
     omega = jnp.exp(log_w)
@@ -471,16 +348,16 @@ def _sigma_min_over_frequency(modal: _ModalSensitivity, loop, log_omegas):
     return direct, omega, check
 
 
-def _loop_point(plant: FastSubsystem, controller: Controller, log_omegas) -> dict:
+def _loop_point(plant: FastSubsystem, controller: FastGain, log_omegas) -> dict:
     """All the sweep's numbers for one plant and a fixed controller (one batch element)."""
-    loop = _loop_matrices(plant, controller)
+    loop = controller.loop_state_space(plant)
     A_cl = controller.closed_loop(plant)  # = A_L - B_L C_L
     eigenvalues, left, right = jax.lax.linalg.eig(A_cl, compute_left_eigenvectors=True)
     n_plant = plant.A.shape[0]
     damping, natural_frequencies = plant_modes(eigenvalues, right, n_plant)
     abscissa = jnp.max(jnp.real(eigenvalues))
     stable = abscissa < 0
-    modal = _ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
+    modal = ModalSensitivity.build(eigenvalues, left, right, loop[1], loop[2])
     sigma, sigma_frequency, check = _sigma_min_over_frequency(modal, loop, log_omegas)
     gm_low, gm_high, pm = _margins(sigma)
     nan = jnp.nan
@@ -507,8 +384,21 @@ def _q2_kernel(q2, static):
     return _loop_point(fast_subsystem(model, q2), controller, log_omegas)
 
 
-def _scaled_plant(nominal: ArmParams, mu_design, q2, payload_mass, stiffness_scale) -> FastSubsystem:
-    """The fast subsystem of the varied arm, in the design's time scale (module docstring)."""
+def scaled_fast_subsystem(nominal: ArmParams, mu_design, q2, payload_mass, stiffness_scale) -> FastSubsystem:
+    """The fast subsystem (eq. 14b) of a varied arm, in the time scale of the design's arm.
+
+    The arm is ``nominal`` with the payload mass replaced and both EI multiplied by
+    ``stiffness_scale``; with its own mu, d^2 z / dtau^2 = (mu_design / mu) (-H'22s z + H'21s u)
+    in the design's tau = t / sqrt(mu_design) (module docstring).
+
+    Arguments:
+        nominal: the design's `ArmParams`.
+        mu_design: the design's perturbation parameter mu0.
+        q2: joint-2 angle, rad; payload_mass: kg; stiffness_scale: the EI factor (> 0).
+
+    Returns:
+        The `FastSubsystem` with H'22s and H'21s scaled by mu_design / mu.
+    """
     params = nominal.replace(payload_mass=payload_mass).scale_stiffness(stiffness_scale)
     ts = two_time_scale(params, q2)
     speed = mu_design / ts.mu
@@ -517,7 +407,7 @@ def _scaled_plant(nominal: ArmParams, mu_design, q2, payload_mass, stiffness_sca
 
 def _parameter_kernel(point, static):
     nominal, mu_design, controller, log_omegas = static
-    plant = _scaled_plant(nominal, mu_design, point["q2"], point["payload_mass"], point["stiffness_scale"])
+    plant = scaled_fast_subsystem(nominal, mu_design, point["q2"], point["payload_mass"], point["stiffness_scale"])
     return _loop_point(plant, controller, log_omegas)
 
 
@@ -566,8 +456,9 @@ def sweep(
         params: the arm (`ArmParams` or `ArmModel`) whose fast subsystem (eq. 14b)
             is closed with the design at every q2.
         q2_grid: 1-D array of joint-2 angles, rad (finite).
-        design: a `FullStateDesign` (or anything with ``K``), a compensator
-            result (``G`` or ``N``, ``P_w``, with its structure), or a controller.
+        design: the fixed fast gain: a `jflex.FastGain`, or what `jflex.fast_gain`
+            makes one from (a `FullStateDesign`, a `CompensatorDesign`, a gain
+            array with ``structure``).
         structure: the `CompensatorStructure` if the design does not carry it.
         nominal_q2: the configuration the design must stabilise (checked eagerly).
         frequencies: the frequency grid (rad per unit tau) for sigma_min, default
@@ -585,7 +476,7 @@ def sweep(
             design that does not stabilise the nominal point (before compiling).
     """
     q2 = check_grid("q2_grid", q2_grid)
-    controller = as_controller(design, structure)
+    controller = fast_gain(design, structure)
     model = arm_model(params)
     check_nominal_stability(controller, fast_subsystem(model, float(nominal_q2)), f"q2 = {nominal_q2}")
     log_w = _log_frequencies(frequencies)
@@ -635,7 +526,7 @@ def sweep_parameters(
         "payload_masses", [float(params.payload_mass)] if payload_masses is None else payload_masses, nonnegative=True
     )
     scales = check_grid("stiffness_scales", [1.0] if stiffness_scales is None else stiffness_scales, positive=True)
-    controller = as_controller(design, structure)
+    controller = fast_gain(design, structure)
     check_nominal_stability(controller, fast_subsystem(params, float(nominal_q2)), f"q2 = {nominal_q2}")
     mu_design = two_time_scale(params, float(nominal_q2)).mu
     log_w = _log_frequencies(frequencies)
@@ -645,7 +536,7 @@ def sweep_parameters(
                f"sweep_parameters_{controller.kind}", devices, progress)
     out = _direct_fallback(
         out,
-        lambda i: _scaled_plant(params, mu_design, *(jnp.asarray(batched[k][i]) for k in batched)),
+        lambda i: scaled_fast_subsystem(params, mu_design, *(jnp.asarray(batched[k][i]) for k in batched)),
         controller,
         log_w,
     )
@@ -653,7 +544,7 @@ def sweep_parameters(
     return _result(out, controller.kind, q2=Q2, payload_mass=PM, stiffness_scale=SC)
 
 
-def _direct_fallback(out: dict, plant_at, controller: Controller, log_omegas) -> dict:
+def _direct_fallback(out: dict, plant_at, controller: FastGain, log_omegas) -> dict:
     """Recompute sigma_min by direct solves where the modal evaluation is not trusted (eager, numpy).
 
     Arguments:
@@ -671,19 +562,14 @@ def _direct_fallback(out: dict, plant_at, controller: Controller, log_omegas) ->
     limits = (MODAL_CONDITION_MAX, MODAL_BIORTHOGONALITY_MAX, MODAL_CHECK_RTOL)
     trusted = np.logical_and.reduce([d <= limit for d, limit in zip(diagnostics, limits)])  # NaN: not trusted
     out["modal_fallback"] = ~trusted
-    if isinstance(controller, FullStateController):
-        gains, structure = controller.K, None
-    else:
-        gains, structure = controller.structure.split(controller.G), controller.structure
+    gains, structure = controller.loop_arguments()
     omegas = np.exp(np.asarray(log_omegas))
     for i in np.flatnonzero(~trusted):
         sigma, omega = min_sigma_over_frequency(plant_at(i), gains, structure=structure, omegas=omegas)
-        margins = margins_from_sigma(sigma)
         stable = bool(out["stable"][i])
         out["sigma_min"][i], out["sigma_min_frequency"][i] = sigma, omega
-        out["gain_margin_low_db"][i] = float(margins["gain_margin_db"][0]) if stable else np.nan
-        out["gain_margin_high_db"][i] = float(margins["gain_margin_db"][1]) if stable else np.nan
-        out["phase_margin_deg"][i] = float(margins["phase_margin_deg"]) if stable else np.nan
+        for key, value in zip(("gain_margin_low_db", "gain_margin_high_db", "phase_margin_deg"), _margins(sigma)):
+            out[key][i] = float(value) if stable else np.nan
     return out
 
 
