@@ -38,12 +38,12 @@ from ..design import (
     closed_loop,
     is_feasible,
     ltr_cost,
-    ltr_problem,
+    paper_ltr_problem,
     phi_model,
     stabilising_start,
     sum_models,
 )
-from ..linalg import lqr, spectral_abscissa
+from ..linalg import spectral_abscissa
 from ..model import ArmModel, ArmParams, arm_model, fast_subsystem, two_time_scale
 from ..model import paper as _paper
 from ._sharding import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
@@ -69,15 +69,10 @@ def _options(options: dict) -> dict:
             for k, v in {**BATCH_DEFAULTS, **options}.items()}
 
 
-def _lqr_weights():
-    return jnp.diag(jnp.asarray(_paper.LQR_Q_DIAG)), jnp.asarray(_paper.LQR_R)
-
-
 def _problem_at(plant, obs_indices, rho):
-    Q, R = _lqr_weights()
     # check=False: the eqx.error_if runtime check is replaced by a flag the caller reports per element.
-    K_full, _ = lqr(plant.A, plant.B, Q, R, check=False)
-    return ltr_problem(plant.A, plant.B, plant.C, K_full, obs_indices, rho), K_full
+    problem = paper_ltr_problem(plant, obs_indices, rho, check=False)
+    return problem, problem.K_full
 
 
 # --------------------------------------------------------------------------- sharded sequential map

@@ -602,13 +602,13 @@ def nominal_designs(params: ArmParams | None = None, *, obs_indices=None, progre
     Returns:
         {"full_state": FullStateDesign, "compensator": CompensatorDesign}.
     """
-    from ..design import design_compensator, full_state_design, ltr_problem
+    from ..design import design_compensator, full_state_design, paper_ltr_problem
 
     params = ArmParams.paper_mu() if params is None else params
     plant = fast_subsystem(params, 0.0)
     lqr_design = full_state_design(plant)
     kwargs = {} if obs_indices is None else {"obs_indices": tuple(obs_indices)}
-    problem = ltr_problem(plant.A, plant.B, plant.C, lqr_design.K, **kwargs)
+    problem = paper_ltr_problem(plant, K_full=lqr_design.K, **kwargs)
     if progress:
         print("designing the canonical compensator at q2 = 0 ...", flush=True)
     compensator = design_compensator(problem)

@@ -382,17 +382,17 @@ def fast_design(system: FastSubsystem, compensator: bool = True, **compensator_o
 
 
 def _design_compensator(system: FastSubsystem, K, obs_indices=None, rho=None, **design_options) -> FastGain:
-    """The compensator of the LTR design (`jflex.ltr_problem`, `jflex.design_compensator`).
+    """The compensator of the LTR design (`jflex.design.paper_ltr_problem`, `jflex.design_compensator`).
 
     Raises ``RuntimeError`` if the design did not converge to a stabilising gain.
     """
-    from ..design import design_compensator, ltr_problem
+    from ..design import design_compensator, paper_ltr_problem
 
     problem_options = {}
     if obs_indices is not None:
         problem_options["obs_indices"] = tuple(obs_indices)
     problem_options["rho"] = _paper.COMPENSATOR_RHO if rho is None else rho
-    problem = ltr_problem(system.A, system.B, system.C, K, **problem_options)
+    problem = paper_ltr_problem(system, K_full=K, **problem_options)
     result = design_compensator(problem, **design_options)
     if not np.isfinite(result.cost) or not result.spectral_abscissa < 0:
         raise RuntimeError(f"the compensator design failed: {result.message}")

@@ -22,6 +22,7 @@ from ._active_set import pair_invariants as pair_invariants
 from ._active_set import project_onto_face as project_onto_face
 from ._lqr import FullStateDesign as FullStateDesign
 from ._lqr import full_state_design as full_state_design
+from ._lqr import paper_lqr_weights as paper_lqr_weights
 from ._ltr import CompensatorStructure as CompensatorStructure
 from ._ltr import LTRProblem as LTRProblem
 from ._ltr import closed_loop as closed_loop
@@ -29,6 +30,7 @@ from ._ltr import cost_check as cost_check
 from ._ltr import ltr_cost as ltr_cost
 from ._ltr import ltr_gradient as ltr_gradient
 from ._ltr import ltr_problem as ltr_problem
+from ._ltr import paper_ltr_problem as paper_ltr_problem
 from ._ltr import lyapunov_pair as lyapunov_pair
 from ._ltr import moerder_calise_gain as moerder_calise_gain
 from ._ltr_derivatives import EigenFactor as EigenFactor

@@ -42,6 +42,15 @@ class FullStateDesign(eqx.Module):
     open_loop_frequencies: Float[Array, " r"]
 
 
+def paper_lqr_weights() -> tuple[Float[Array, "8 8"], Float[Array, "2 2"]]:
+    """The paper's LQR weights of Section 4: Q = diag(0, 0, 0, 0, 0.015, 0, 0.005, 0.0005), R = I.
+
+    Returns:
+        (Q, R), float64.
+    """
+    return jnp.diag(jnp.asarray(_paper.LQR_Q_DIAG)), jnp.asarray(_paper.LQR_R)
+
+
 def full_state_design(
     system: FastSubsystem,
     Q: Float[ArrayLike, "s s"] | None = None,
@@ -67,8 +76,9 @@ def full_state_design(
     if n % 2:
         raise ValueError(f"the fast state (z_f, dz_f/dtau) has even dimension; A has shape {A.shape}")
     r = n // 2
-    Q = jnp.diag(jnp.asarray(_paper.LQR_Q_DIAG)) if Q is None else jnp.asarray(Q, dtype=jnp.float64)
-    R = jnp.asarray(_paper.LQR_R) if R is None else jnp.asarray(R, dtype=jnp.float64)
+    Q0, R0 = paper_lqr_weights()
+    Q = Q0 if Q is None else jnp.asarray(Q, dtype=jnp.float64)
+    R = R0 if R is None else jnp.asarray(R, dtype=jnp.float64)
     if Q.shape != (n, n):
         raise ValueError(f"Q must be ({n}, {n}) like A, got {Q.shape}")
     K, P = lqr(A, B, Q, R)

@@ -29,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ..linalg import solve_lyapunov
+from ..linalg import lqr, solve_lyapunov
+from ._lqr import paper_lqr_weights
 from ..validation import as_matrix, as_square, check_option, is_concrete
 
 
@@ -213,6 +214,34 @@ def ltr_problem(
     R = rho * jnp.eye(p)
     X0 = jnp.zeros((s + p, s + p)).at[:s, :s].set(B @ B.T)  # eq. (27)
     return LTRProblem(A_aug, B_aug, C_aug, Q, R, X0, A, B, C, K_full, jnp.asarray(rho, dtype=jnp.float64), structure)
+
+
+def paper_ltr_problem(
+    system,
+    obs_indices: tuple[int, ...] = (1, 3),
+    rho: float = 1e-6,
+    *,
+    K_full: Float[ArrayLike, "m s"] | None = None,
+    check: bool = True,
+) -> LTRProblem:
+    """The paper's chain from a fast subsystem to its LTR problem: K* by the LQR of eq. (15), then eq. (24-27).
+
+    Arguments:
+        system: the fast subsystem (A, B, C) (a `FastSubsystem`).
+        obs_indices: the compensator's observability indices.
+        rho: the LTR control weight (eq. 26); the paper's 1e-6 by default.
+        K_full: the full-state gain K*, if already designed; by default the LQR gain
+            with the paper's weights (`paper_lqr_weights`), as `full_state_design` computes it.
+        check: passed to `jflex.lqr` (False under ``vmap`` where the caller flags failures itself).
+
+    Returns:
+        The `LTRProblem`; its ``K_full`` is K*.
+    """
+    if K_full is None:
+        Q, R = paper_lqr_weights()
+        K_full, _ = lqr(jnp.asarray(system.A, dtype=jnp.float64), jnp.asarray(system.B, dtype=jnp.float64), Q, R,
+                        check=check)
+    return ltr_problem(system.A, system.B, system.C, K_full, obs_indices, rho)
 
 
 def _check_gain(problem: LTRProblem, G) -> Float[Array, "p q"]:
