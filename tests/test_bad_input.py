@@ -84,3 +84,59 @@ def test_solve_lyapunov_traced_nan_fails_under_jit():
     np.testing.assert_allclose(STABLE @ X + X @ STABLE.T + EYE2, 0.0, atol=1e-13)  # the good call: the equation holds
     with pytest.raises(RUNTIME_ERRORS, match="Q must be finite"):
         jax.block_until_ready(solve(NAN2))
+
+
+STATE = np.zeros(6)
+MORE_CASES = [
+    ("accelerations NaN theta", lambda: jflex.accelerations(jflex.ArmParams(), np.full(6, np.nan), STATE, np.zeros(2)), ValueError, "theta must be finite"),
+    ("accelerations inf u", lambda: jflex.accelerations(jflex.ArmParams(), STATE, STATE, np.array([np.inf, 0.0])), ValueError, "u must be finite"),
+    ("mass_matrix complex theta", lambda: jflex.mass_matrix(jflex.ArmParams(), STATE + 1j), TypeError, "theta must be real"),
+    ("two_time_scale NaN q2", lambda: jflex.two_time_scale(jflex.ArmParams(), float("nan")), ValueError, "q2 must be finite"),
+    ("fast_subsystem NaN q2", lambda: jflex.fast_subsystem(jflex.ArmParams(), float("nan")), ValueError, "q2 must be finite"),
+]
+
+
+@pytest.mark.parametrize("call, error, fragment", [c[1:] for c in MORE_CASES], ids=[c[0] for c in MORE_CASES])
+def test_bad_state_raises_naming_the_argument(call, error, fragment):
+    with pytest.raises(error, match=fragment):
+        call()
+
+
+@pytest.fixture(scope="module")
+def slow_controller():
+    return jflex.paper_controllers(jflex.ArmParams.paper_mu(), {})["slow"]
+
+
+SIM_CASES = [
+    ("rtol negative", dict(rtol=-1e-6), "rtol must be positive"),
+    ("atol NaN", dict(atol=float("nan")), "atol must be finite"),
+    ("dt_control zero", dict(dt_control=0.0), "dt_control must be positive"),
+    ("t_final inf", dict(t_final=float("inf")), "t_final must be finite"),
+    ("t_final huge", dict(t_final=1e9), "MAX_SAVED_SAMPLES"),
+    ("t_final negative", dict(t_final=-1.0), "t_final must be positive"),
+    ("max steps zero", dict(max_steps_per_interval=0), "max_steps_per_interval must be >= 1"),
+    ("theta0 NaN", dict(theta0=np.full(6, np.nan)), "theta0 must be finite"),
+]
+
+
+@pytest.mark.parametrize("kwargs, fragment", [c[1:] for c in SIM_CASES], ids=[c[0] for c in SIM_CASES])
+def test_simulate_refuses_bad_settings_before_running(slow_controller, kwargs, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        jflex.simulate(jflex.ArmParams.paper_mu(), slow_controller, **kwargs)
+
+
+def test_fixed_step_blow_up_is_not_success():
+    # A destabilising gain (-50 K: the fast loop's poles move far into the right half plane) with one
+    # fixed 1 ms step per interval: the states overflow to inf/NaN within 0.5 s. The same run with the
+    # LQR gain K stays finite and succeeds, so the flag reports the blow-up, not the step-size setting.
+    import diffrax as dfx
+
+    arm = jflex.ArmParams.paper_mu()
+    K = jflex.full_state_design(jflex.fast_subsystem(arm, 0.0)).K
+    runs = {}
+    for scale in (1.0, -50.0):
+        law = jflex.paper_controllers(arm, jflex.FastGain.full_state(scale * K))["composite_full_state"]
+        runs[scale] = jflex.simulate(arm, law, t_final=0.5, stepsize_controller=dfx.ConstantStepSize())
+    assert bool(runs[1.0].success) and np.all(np.isfinite(np.asarray(runs[1.0].theta)))
+    assert not np.all(np.isfinite(np.asarray(runs[-50.0].theta)))
+    assert not bool(runs[-50.0].success)

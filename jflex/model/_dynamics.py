@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..validation import as_real_array, check_finite
 from ._modes import ClampedModes, clamped_modes, quadrature
 from ._params import ArmParams
 
@@ -151,12 +152,13 @@ def _build_model(params: ArmParams) -> ArmModel:
 
 
 def _check_theta(theta, name="theta"):
-    theta = jnp.asarray(theta, dtype=jnp.float64)
+    # Concrete values only (traced=False): the simulation calls these functions at every stage.
+    theta = as_real_array(name, theta)
     if theta.shape != (N_COORDINATES,):
         raise ValueError(
             f"{name} must have shape (6,) = (q1, q2, d11, d12, d21, d22), got {theta.shape}"
         )
-    return theta
+    return check_finite(name, theta, traced=False)
 
 
 def _rot(a):
@@ -488,9 +490,10 @@ def accelerations(params: ArmParams | ArmModel, theta, theta_dot, u) -> Float[Ar
     """
     theta = _check_theta(theta)
     theta_dot = _check_theta(theta_dot, "theta_dot")
-    u = jnp.asarray(u, dtype=jnp.float64)
+    u = as_real_array("u", u)
     if u.shape != (N_JOINTS,):
         raise ValueError(f"u must have shape (2,) (joint torques), got {u.shape}")
+    u = check_finite("u", u, traced=False)
     return _accelerations(arm_model(params), theta, theta_dot, u)
 
 

@@ -23,6 +23,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..validation import as_real_array, check_finite
 from ._dynamics import N_JOINTS, ArmModel, _mass_matrix, arm_model, dynamics_terms
 from ._fast import FastSubsystem, fast_subsystem_from_primed
 from ._params import ArmParams
@@ -81,9 +82,10 @@ def two_time_scale(params: ArmParams | ArmModel, q2) -> TwoTimeScale:
         A `TwoTimeScale`. jit-, vmap- (over q2 or params) and grad-compatible.
     """
     model = arm_model(params)
-    q2 = jnp.asarray(q2, dtype=jnp.float64)
+    q2 = as_real_array("q2", q2)
     if q2.shape != ():
         raise ValueError(f"q2 must be a scalar angle, got shape {q2.shape}")
+    q2 = check_finite("q2", q2, traced=False)
     theta = jnp.zeros(6).at[1].set(q2)
     M = _mass_matrix(model, theta)
     H = jnp.linalg.inv(M)

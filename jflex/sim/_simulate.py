@@ -32,6 +32,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ..control import AbstractController
+from ..validation import check_finite, check_option
 from ..model import (
     N_COORDINATES,
     N_JOINTS,
@@ -47,6 +48,9 @@ from ..model import paper as _paper
 from ._merson import Merson
 
 _STATE = 2 * N_COORDINATES
+
+#: The most samples `simulate` saves in one run (memory: about 50 floats per sample).
+MAX_SAVED_SAMPLES = 10_000_000
 
 
 class SimulationResult(eqx.Module):
@@ -67,8 +71,9 @@ class SimulationResult(eqx.Module):
         work: (n,) work of the torques since t = 0, J.
         steps: total solver steps (accepted and rejected) over the run.
         rejected_steps: rejected solver steps.
-        success: whether every interval's solve succeeded (False: some interval
-            hit max_steps or failed; the series after it are not to be trusted).
+        success: whether every interval's solve succeeded with a finite state (False:
+            some interval hit max_steps, failed, or produced NaN/inf; the series after
+            it are not to be trusted).
         model: the plant `ArmModel` (for energies and metrics).
     """
 
@@ -186,12 +191,26 @@ def simulate(
         theta0, theta_dot0: (6,) initial state; default at rest at q_d(0), d = 0.
         adjoint: diffrax adjoint (default `RecursiveCheckpointAdjoint`).
 
+    Raises:
+        ValueError: t_final, dt_control, rtol or atol not positive and finite,
+            t_final not a whole number of periods, more than `MAX_SAVED_SAMPLES`
+            samples to save, a non-finite initial state.
+
     Returns:
         A `SimulationResult`. Pure and jit/vmap/grad-compatible in params,
         controller leaves and initial state (t_final, dt_control, save_every and
         the solver settings are static).
     """
+    dt_control = check_option("dt_control", dt_control, lower=0.0, strict_lower=True)
+    t_final = check_option("t_final", t_final, lower=0.0, strict_lower=True)
+    if stepsize_controller is None:
+        rtol = check_option("rtol", rtol, lower=0.0, strict_lower=True)
+        atol = check_option("atol", atol, lower=0.0, strict_lower=True)
+    max_steps_per_interval = check_option("max_steps_per_interval", max_steps_per_interval, lower=1, integer=True)
     n_float = t_final / dt_control
+    if n_float > MAX_SAVED_SAMPLES * (save_every if isinstance(save_every, int) and save_every > 0 else 1):
+        raise ValueError(f"t_final / dt_control = {n_float:.3g} samples to save (save_every = {save_every}) exceeds "
+                         f"MAX_SAVED_SAMPLES = {MAX_SAVED_SAMPLES:g}: shorten t_final or save less often")
     n_intervals = int(round(n_float))
     if n_intervals < 1 or abs(n_float - n_intervals) > 1e-9 * max(1.0, n_float):
         raise ValueError(f"t_final = {t_final} must be a positive whole number of sampling periods {dt_control}")
@@ -202,6 +221,7 @@ def simulate(
     if not isinstance(params, (ArmParams, ArmModel)):
         raise ValueError(f"params must be ArmParams or ArmModel, got {type(params).__name__}")
     theta0, theta_dot0 = _initial_state(controller, theta0, theta_dot0)
+    theta0, theta_dot0 = check_finite("theta0", theta0), check_finite("theta_dot0", theta_dot0)
     solver = _solver(solver)
     if stepsize_controller is None:
         stepsize_controller = dfx.PIDController(rtol=rtol, atol=atol)
@@ -251,7 +271,8 @@ def _simulate(params, controller, theta0, theta_dot0, dt, n_intervals, save_ever
             cstate_next,
             steps + sol.stats["num_steps"],
             rejected + sol.stats["num_rejected_steps"],
-            ok & (sol.result == dfx.RESULTS.successful),
+            # A solve that "succeeded" into NaN/inf (a fixed step size on an unstable loop) is a failure.
+            ok & (sol.result == dfx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.ys[-1])),
             sol.stats["num_accepted_steps"],
         )
         return carry, (t, y, signals)
