@@ -249,6 +249,35 @@ def test_sharded_over_two_cpu_devices_equals_unsharded():
     assert float(res.stdout.strip().splitlines()[-1]) < 1e-12
 
 
+def test_compensator_sweep_on_two_cpu_devices_does_not_hang():
+    # A compensator swept over 61 values of q2 (one padded chunk of 64) on two host devices: with
+    # jax.vmap per device the two devices' batched LAPACK calls deadlocked in XLA's CPU thread pool
+    # (0 % CPU, for as long as it was left); batch_map now maps the elements one after the other on
+    # each device there. The numbers equal the single-device vmapped sweep's to rounding.
+    script = textwrap.dedent(
+        """
+        import jax, numpy as np, jflex
+        from jflex.batch import sweep, several_cpu_devices
+        assert len(jax.devices()) == 2 and several_cpu_devices(), jax.devices()
+        model = jflex.arm_model(jflex.ArmParams.paper_mu())
+        plant = jflex.fast_subsystem(model, 0.0)
+        problem = jflex.design.paper_ltr_problem(plant, (1, 3))
+        G, ok = jflex.stabilising_start(problem, target_abscissa=-0.05)
+        assert ok
+        gain = jflex.FastGain.compensator(G, problem.structure)
+        q2 = np.linspace(-np.pi, np.pi, 61)
+        both = sweep(model, q2, gain)
+        one = sweep(model, q2, gain, devices=jax.devices()[:1])
+        print(max(np.nanmax(np.abs(both.sigma_min - one.sigma_min)), np.nanmax(np.abs(both.damping - one.damping))))
+        """
+    )
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 " + env.get("XLA_FLAGS", "")
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert float(res.stdout.strip().splitlines()[-1]) < 1e-10
+
+
 def test_resumable_sweep(tmp_path, paper_mu_model, lqr0, full_state_sweep):
     first = sweep(paper_mu_model, Q2_GRID, lqr0, out_dir=str(tmp_path), chunk_size=4)
     chunks = sorted(f for f in os.listdir(tmp_path) if "_chunk" in f)

@@ -5,9 +5,9 @@ from ._multimodel import GainSchedule as GainSchedule
 from ._multimodel import MultiModelDesign as MultiModelDesign
 from ._multimodel import gain_schedule as gain_schedule
 from ._multimodel import multi_model_design as multi_model_design
-from ._multimodel import sharded_sequential_map as sharded_sequential_map
 from ._sharding import BATCH_AXIS as BATCH_AXIS
 from ._sharding import batch_map as batch_map
+from ._sharding import several_cpu_devices as several_cpu_devices
 from ._sharding import batch_size_of as batch_size_of
 from ._sharding import fingerprint as fingerprint
 from ._sharding import run_chunked as run_chunked

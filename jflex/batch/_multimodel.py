@@ -20,6 +20,7 @@ fine q2 grid with `jflex.batch.sweep`.
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any
 
 import equinox as eqx
@@ -46,7 +47,7 @@ from ..design import (
 from ..linalg import spectral_abscissa
 from ..model import ArmModel, ArmParams, arm_model, fast_subsystem, two_time_scale
 from ..model import paper as _paper
-from ._sharding import BATCH_AXIS, _gather, _mesh, _pad, _shard, batch_map
+from ._sharding import batch_map
 from ._sweep import (
     SweepResult,
     check_grid,
@@ -73,39 +74,6 @@ def _problem_at(plant, obs_indices, rho):
     # check=False: the eqx.error_if runtime check is replaced by a flag the caller reports per element.
     problem = paper_ltr_problem(plant, obs_indices, rho, check=False)
     return problem, problem.K_full
-
-
-# --------------------------------------------------------------------------- sharded sequential map
-
-_map_compiled: dict = {}
-
-
-def sharded_sequential_map(fn, batched, *, static=None, devices=None):
-    """Like `jflex.batch.batch_map`, but each device maps ``fn`` over its shard with ``lax.map``.
-
-    The batch axis is split over a 1-D mesh of the devices with ``jax.shard_map``;
-    inside a shard the elements run one after the other in one compiled loop
-    (no batching of ``fn``'s own ``while_loop``s). Padding and gathering as in
-    `batch_map`.
-    """
-    from jax.sharding import PartitionSpec
-
-    size = int(np.shape(jax.tree_util.tree_leaves(batched)[0])[0])
-    mesh = _mesh(devices)
-    n_dev = mesh.devices.size
-    target = -(-size // n_dev) * n_dev
-    padded = _shard(_pad(batched, size, target), mesh)
-    key = (fn, n_dev)
-    if key not in _map_compiled:
-        def per_shard(b, s):
-            return jax.lax.map(lambda e: fn(e, s), b)
-
-        _map_compiled[key] = jax.jit(
-            jax.shard_map(per_shard, mesh=mesh, in_specs=(PartitionSpec(BATCH_AXIS), PartitionSpec()),
-                          out_specs=PartitionSpec(BATCH_AXIS), check_vma=False)
-        )
-    out = _gather(_map_compiled[key](padded, static))
-    return jax.tree_util.tree_map(lambda x: x[:size], out)
 
 
 # --------------------------------------------------------------------------- gain schedule
@@ -229,10 +197,9 @@ def gain_schedule(
         devices: JAX devices to shard the batch over (default all).
         mode: "map" (default): the batch is split over the devices (shard_map) and
             each device runs its elements one after the other (``lax.map``) inside
-            one compiled call; "vmap": ``jax.vmap`` of the whole optimiser (with
-            jaxlib 0.10.2 on CPU the vmapped optimiser deadlocks: its batched
-            LAPACK calls wait on each other in XLA's thread pool, see the
-            README; use it on GPU).
+            one compiled call; "vmap": ``jax.vmap`` of the whole optimiser, for
+            GPUs (on CPU its batched LAPACK calls can deadlock in XLA's thread
+            pool, docs/architecture.md: there it warns and runs "map").
         **options: optimiser options (`BATCH_DEFAULTS`).
 
     Returns:
@@ -251,10 +218,14 @@ def gain_schedule(
         raise ValueError(f"rho must be > 0 and margin >= 0, got rho={rho}, margin={margin}")
     static = (model, start, jnp.asarray(float(margin)), jnp.asarray(float(rho)), jnp.asarray(float(tol)),
               _options(options))
+    if mode == "vmap" and all(d.platform == "cpu" for d in (jax.devices() if devices is None else devices)):
+        warnings.warn("gain_schedule(mode='vmap') can deadlock on CPU (batched LAPACK calls in XLA's thread pool); "
+                      "running mode='map' instead", RuntimeWarning, stacklevel=2)
+        mode = "map"
     if mode == "vmap":
-        out = batch_map(_schedule_kernel, q2, static=static, devices=devices)
+        out = batch_map(_schedule_kernel, q2, static=static, devices=devices, sequential=False)
     elif mode == "map":
-        out = sharded_sequential_map(_schedule_kernel, q2, static=static, devices=devices)
+        out = batch_map(_schedule_kernel, q2, static=static, devices=devices, sequential=True)
     else:
         raise ValueError(f"mode must be 'map' or 'vmap', got {mode!r}")
     return GainSchedule(q2=q2, **{k: np.asarray(v) for k, v in out.items()}, structure=start.structure)

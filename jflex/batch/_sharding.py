@@ -80,8 +80,28 @@ def _gather(tree):
 _compiled: dict = {}
 
 
-def batch_map(fn: Callable, batched, *, static=None, devices=None, pad_to: int | None = None) -> Any:
-    """Evaluate ``jax.vmap(fn)`` over the leading axis of ``batched``, sharded over the devices.
+def several_cpu_devices(devices=None) -> bool:
+    """Whether the devices are more than one CPU device (``--xla_force_host_platform_device_count``).
+
+    There, several devices running batched LAPACK calls (the ``vmap`` of an
+    eigendecomposition, LU or triangular solve) at once can deadlock in XLA's
+    shared CPU thread pool (each call splits its batch over the pool and waits for
+    pieces queued behind the other device's), so `batch_map` maps the elements one
+    after the other on each device instead.
+
+    Arguments:
+        devices: the devices (default: all of ``jax.devices()``).
+
+    Returns:
+        True for two or more devices, all of them CPUs.
+    """
+    devices = jax.devices() if devices is None else list(devices)
+    return len(devices) > 1 and all(d.platform == "cpu" for d in devices)
+
+
+def batch_map(fn: Callable, batched, *, static=None, devices=None, pad_to: int | None = None,
+              sequential: bool | None = None) -> Any:
+    """Evaluate ``fn`` over the leading axis of ``batched``, sharded over the devices.
 
     Arguments:
         fn: a pure function ``fn(element, static) -> pytree`` (or ``fn(element)``
@@ -91,6 +111,11 @@ def batch_map(fn: Callable, batched, *, static=None, devices=None, pad_to: int |
         devices: the devices to shard over (default: all of ``jax.devices()``).
         pad_to: pad the batch to at least this size (so that chunks of a long run
             share one compilation).
+        sequential: how each device runs its shard: False, ``jax.vmap(fn)`` (one
+            batched computation); True, ``lax.map`` (the elements one after the
+            other in one compiled loop, under ``jax.shard_map``). Default: True on
+            several CPU devices (`several_cpu_devices`: batched LAPACK calls can
+            deadlock there), False otherwise.
 
     Returns:
         The pytree of results with the batch axis first, as numpy arrays.
@@ -98,14 +123,23 @@ def batch_map(fn: Callable, batched, *, static=None, devices=None, pad_to: int |
     size = batch_size_of(batched)
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
+    if sequential is None:
+        sequential = several_cpu_devices(mesh.devices.flat)
     target = -(-max(size, pad_to or 0) // n_dev) * n_dev
     padded = _shard(_pad(batched, size, target), mesh)
-    key = (fn, n_dev, static is None)
+    key = (fn, n_dev, static is None, bool(sequential))
     if key not in _compiled:
-        if static is None:
-            _compiled[key] = jax.jit(jax.vmap(lambda b, s: fn(b)))
+        one = (lambda e, s: fn(e)) if static is None else fn
+        if sequential:
+            def per_shard(b, s):
+                return jax.lax.map(lambda e: one(e, s), b)
+
+            _compiled[key] = jax.jit(
+                jax.shard_map(per_shard, mesh=mesh, in_specs=(PartitionSpec(BATCH_AXIS), PartitionSpec()),
+                              out_specs=PartitionSpec(BATCH_AXIS), check_vma=False)
+            )
         else:
-            _compiled[key] = jax.jit(jax.vmap(fn, in_axes=(0, None)))
+            _compiled[key] = jax.jit(jax.vmap(one, in_axes=(0, None)))
     out = _compiled[key](padded, static)
     out = _gather(out)
     return jax.tree_util.tree_map(lambda x: x[:size], out)
