@@ -41,6 +41,7 @@ from jflex.design import (
     perturbed_starts,
     stabilising_start,
 )
+from jflex.batch import fingerprint
 from jflex.report import write_csv
 
 MARGIN = 0.01
@@ -53,17 +54,24 @@ def make_starts(problem, n, seed=0, cache=None):
     The starts are cached in ``cache`` (an .npz path) when given, so that the benchmark and the
     multistart experiment use the same starts and a rerun does not rebuild them.
     """
+    key = fingerprint(problem, seed)  # the starts belong to this problem and seed
     if cache and os.path.exists(cache):
-        data = np.load(cache)
-        if data["starts"].shape[0] >= n and int(data["seed"]) == seed:
-            return data["starts"][:n]
+        try:
+            with np.load(cache) as data:
+                stored = {k: data[k] for k in data.files}
+            if (str(stored.get("problem")) == key and stored["starts"].shape[0] >= n
+                    and np.all(np.isfinite(stored["starts"]))):
+                return stored["starts"][:n]
+            print(f"{cache} holds starts of another problem, seed or count: rebuilding", flush=True)
+        except Exception as exc:  # truncated or garbage file
+            print(f"{cache} is unreadable ({type(exc).__name__}): rebuilding", flush=True)
     t = time.perf_counter()
     base, ok = stabilising_start(problem)
     starts = np.asarray(perturbed_starts(problem, base, n, seed=seed))
     print(f"{len(starts)} starts (default start stabilised={ok}) in {time.perf_counter() - t:.1f} s", flush=True)
     if cache:
         os.makedirs(os.path.dirname(cache), exist_ok=True)
-        np.savez(cache, starts=starts, seed=seed)
+        np.savez(cache, starts=starts, seed=seed, problem=key)
     return starts
 
 

@@ -140,3 +140,11 @@ def test_fixed_step_blow_up_is_not_success():
     assert bool(runs[1.0].success) and np.all(np.isfinite(np.asarray(runs[1.0].theta)))
     assert not np.all(np.isfinite(np.asarray(runs[-50.0].theta)))
     assert not bool(runs[-50.0].success)
+
+
+def test_paper_mu_refuses_a_non_finite_mu_at_once():
+    # It used to compute the modes first and fail 11 s later with an unrelated message.
+    with pytest.raises(ValueError, match="mu must be finite"):
+        jflex.ArmParams.paper_mu(mu=float("inf"))
+    with pytest.raises(ValueError, match="mu must be positive"):
+        jflex.ArmParams.paper_mu(mu=0.0)

@@ -14,7 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..validation import as_real_array, check_range
+from ..validation import as_real_array, check_option, check_range
 from . import _paper
 
 
@@ -159,8 +159,7 @@ class ArmParams(eqx.Module):
         """
         from ._modes import clamped_modes
 
-        if not mu > 0:
-            raise ValueError(f"mu must be positive, got {mu}")
+        mu = check_option("mu", mu, lower=0.0, strict_lower=True)
         base = cls(**kwargs)
         k_min = float(jnp.min(clamped_modes(base).stiffness))
         return base.scale_stiffness(1.0 / (mu * k_min))
