@@ -12,3 +12,4 @@ from ._spectral import modal_damping as modal_damping
 from ._spectral import spectral_abscissa as spectral_abscissa
 from ._trust_region import trust_region_step as trust_region_step
 from ._trust_region import trust_region_step_eigh as trust_region_step_eigh
+from ._trust_region import TrustRegionUpdate as TrustRegionUpdate

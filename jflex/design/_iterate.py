@@ -1,0 +1,135 @@
+"""One interface for the compensator solvers and one driver (after optimistix's ``_iterate.py``).
+
+A solver is a frozen `eqx.Module` whose fields are its options (validated in ``__check_init__``) with
+
+    init(objective, G0) -> state
+    step(objective, state) -> state
+    terminate(objective, state) -> bool (array)
+    postprocess(objective, state) -> `SolverOutcome`
+
+and a class attribute ``driver`` that says how `iterative_solve` runs it: ``"while"`` (the whole loop in
+one compiled `lax.while_loop`), ``"chunks"`` (compiled chunks of `HOST_LOOP_CHUNK` iterations driven from
+Python, so that the iterates can be timed and a new problem of the same shapes does not recompile) or
+``"host"`` (a Python loop of steps, each compiled or not: the solvers whose step needs host decisions).
+The objective is a pytree the solver knows how to read (the problem, the constraints, the barrier weight).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, ClassVar
+
+import equinox as eqx
+import jax
+
+#: Iterations per compiled call of the ``"chunks"`` driver.
+HOST_LOOP_CHUNK = 32
+
+
+class SolverOutcome(eqx.Module):
+    """What one solver run returns.
+
+    Attributes:
+        G: the end point.
+        iterations: iterations made.
+        result: why it stopped, a name of `jflex.design.RUN_RESULTS`.
+        events: what it did, as (kind, dict) pairs for `jflex.design.design_message`.
+        history: solver dependent (a dict, or a list of costs).
+        state: the final state.
+    """
+
+    G: Any
+    iterations: int
+    result: str = "successful"
+    events: tuple = ()
+    history: Any = None
+    state: Any = None
+
+
+class AbstractDesignSolver(eqx.Module):
+    """The interface of the compensator solvers (module docstring)."""
+
+    driver: ClassVar[str] = "while"
+
+    def init(self, objective, G0):
+        raise NotImplementedError
+
+    def step(self, objective, state):
+        raise NotImplementedError
+
+    def terminate(self, objective, state):
+        raise NotImplementedError
+
+    def postprocess(self, objective, state) -> SolverOutcome:
+        raise NotImplementedError
+
+    def compiled(self) -> AbstractDesignSolver:
+        """The solver as the compiled drivers see it (e.g. an iteration limit made an array, so that a new
+        limit does not recompile)."""
+        return self
+
+
+def loop(solver: AbstractDesignSolver, objective, G0):
+    """The solver's loop as a `lax.while_loop` (inside jit, vmap or `lax.map`): the final state."""
+    return jax.lax.while_loop(lambda st: ~solver.terminate(objective, st),
+                              lambda st: solver.step(objective, st), solver.init(objective, G0))
+
+
+@eqx.filter_jit
+def _while(solver, objective, G0):
+    return loop(solver, objective, G0)
+
+
+@eqx.filter_jit
+def _chunks_init(solver, objective, G0):
+    st = solver.init(objective, G0)
+    return st, ~solver.terminate(objective, st)
+
+
+@eqx.filter_jit
+def _chunk(solver, objective, st, chunk):
+    """Up to ``chunk`` iterations in one compiled call; returns (state, go on, iterates, which ran)."""
+
+    def one(st, _):
+        go = ~solver.terminate(objective, st)
+        st = jax.lax.cond(go, lambda s: solver.step(objective, s), lambda s: s, st)
+        return st, (st.G, go)
+
+    st, (Gs, ran) = jax.lax.scan(one, st, None, length=chunk)
+    return st, ~solver.terminate(objective, st), Gs, ran
+
+
+def iterative_solve(solver: AbstractDesignSolver, objective, G0, *, on_chunk=None, chunk: int = HOST_LOOP_CHUNK,
+                    postprocess: bool = True):
+    """Run ``solver`` on ``objective`` from G0 with the solver's driver.
+
+    Arguments:
+        solver: an `AbstractDesignSolver`.
+        objective: what the solver minimises (its own type: a pytree, arrays traced).
+        G0: the start.
+        on_chunk: ``"chunks"`` driver only: called after every compiled call with the
+            ``time.perf_counter()`` at which it began, the chunk's iterates (chunk, p, q) and a mask of the
+            iterations that ran.
+        chunk: iterations per compiled call of the ``"chunks"`` driver.
+        postprocess: return the solver's `SolverOutcome` (else the final state).
+
+    Returns:
+        A `SolverOutcome` (or the final state).
+    """
+    compiled = solver.compiled()
+    if solver.driver == "while":
+        st = _while(compiled, objective, G0)
+    elif solver.driver == "chunks":
+        st, go = _chunks_init(compiled, objective, G0)
+        while bool(go):
+            began = time.perf_counter()
+            st, go, Gs, ran = _chunk(compiled, objective, st, chunk)
+            if on_chunk is not None:
+                on_chunk(began, Gs, ran)
+    elif solver.driver == "host":
+        st = solver.init(objective, G0)
+        while not bool(solver.terminate(objective, st)):
+            st = solver.step(objective, st)
+    else:
+        raise ValueError(f"unknown driver {solver.driver!r}")
+    return solver.postprocess(objective, st) if postprocess else st
