@@ -21,7 +21,6 @@ from jflex.design import (
     project_onto_face,
 )
 from jflex.design._active_set import FACE_TARGET, PAIR_CONSTRAINTS
-from jflex.design._optimise import _resolve_active_set
 
 MARGIN = 0.01
 BOUND = 1000.0
@@ -224,10 +223,14 @@ def test_face_newton_stops_at_once_at_its_own_end_point(paper_problem, bounded_d
 
 def test_active_set_resolution_and_errors(paper_problem, start):
     # Default: on for barrier-newton on the margin formulation with a pole bound, off otherwise.
-    assert _resolve_active_set(None, "barrier-newton", "margin", BOUND)
-    assert not _resolve_active_set(None, "barrier-newton", "margin", None)
-    assert not _resolve_active_set(None, "barrier-newton", "shifted", BOUND)
-    assert not _resolve_active_set(None, "lbfgs", "margin", BOUND)
+    from jflex.design import ActiveSet, preset
+
+    assert isinstance(preset(paper_problem, max_pole_magnitude=BOUND), ActiveSet)
+    assert not isinstance(preset(paper_problem), ActiveSet)
+    assert not isinstance(preset(paper_problem, formulation="shifted", max_pole_magnitude=BOUND), ActiveSet)
+    assert not isinstance(preset(paper_problem, "lbfgs", max_pole_magnitude=BOUND), ActiveSet)
+    with pytest.raises(ValueError, match="rounds"):
+        ActiveSet(None, rounds=0)
     with pytest.raises(ValueError, match="active_set"):
         design_compensator(paper_problem, "lbfgs", start, active_set=True)
     with pytest.raises(ValueError, match="max_pole_magnitude is None"):

@@ -16,7 +16,7 @@ from jflex.design import (
     moerder_calise,
     phi_model,
 )
-from jflex.design._optimise import _barrier_newton_host
+from jflex.design._barrier_newton import _barrier_newton_host
 
 MARGIN = 0.01
 
@@ -161,23 +161,28 @@ def test_rho1_design_reaches_kkt_and_is_a_moerder_calise_fixed_point(rho1_proble
 
 
 def test_rho_continuation_schedule_and_errors(paper_problem):
-    from jflex.design._optimise import _continuation_rhos, _resolve_rho_continuation
+    from jflex.design import DEFAULT_PORTFOLIO, BarrierNewton, MultiStart, Polish, Portfolio, RhoContinuation, preset
 
     # Decades from 1 down to (excluding) the problem's rho = 1e-6, for True and for "portfolio".
     decades = (1.0, 0.1, 0.01, 1e-3, 1e-4, 1e-5)
-    assert _continuation_rhos(paper_problem, "barrier-newton", True) == decades
-    assert _continuation_rhos(paper_problem, "barrier-newton", "portfolio") == decades
-    assert _continuation_rhos(paper_problem, "barrier-newton", False) == ()
-    assert _continuation_rhos(paper_problem, "barrier-newton", (1e-2, 1e-7)) == (1e-2,)
+    newton = BarrierNewton()
+    assert RhoContinuation(newton).stages(paper_problem) == decades
+    assert RhoContinuation(newton, ()).stages(paper_problem) == ()
+    assert RhoContinuation(newton, (1e-2, 1e-7)).stages(paper_problem) == (1e-2,)
     with pytest.raises(ValueError, match="decreasing"):
-        _continuation_rhos(paper_problem, "barrier-newton", (1e-3, 1e-2))
-    assert _continuation_rhos(paper_problem, "barrier-newton", np.array([1e-2, 1e-7])) == (1e-2,)
+        RhoContinuation(newton, (1e-3, 1e-2))
+    assert RhoContinuation(newton, np.array([1e-2, 1e-7])).stages(paper_problem) == (1e-2,)
+    assert preset(paper_problem, G0_given=True, rho_continuation=True).solver.stages(paper_problem) == decades
     # The default (None): the portfolio without G0, no continuation from a given G0 or for another method.
-    assert _resolve_rho_continuation(None, "barrier-newton", False) == "portfolio"
-    assert _resolve_rho_continuation(None, "barrier-newton", True) is False
-    assert _resolve_rho_continuation(None, "adam", False) is False
+    default = preset(paper_problem)
+    assert isinstance(default, Polish) and isinstance(default.solver, MultiStart)
+    portfolio = default.solver.solver
+    assert isinstance(portfolio, Portfolio)
+    assert [(bool(r.stages(paper_problem)), r.solver.mu0) for r in portfolio.solvers] == list(DEFAULT_PORTFOLIO)
+    assert preset(paper_problem, G0_given=True).solver.stages(paper_problem) == ()
+    assert not isinstance(preset(paper_problem, "adam").solver, RhoContinuation)
     with pytest.raises(ValueError, match="'portfolio'"):
-        _resolve_rho_continuation("always", "barrier-newton", False)
+        preset(paper_problem, rho_continuation="always")
     with pytest.raises(ValueError, match="barrier-newton"):
         design_compensator(paper_problem, "adam", np.zeros((4, 6)) + 1.0, rho_continuation=True)
 
@@ -199,9 +204,9 @@ def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
     assert best.iterations == sum(r.iterations for r in alone)
     assert f"best of {len(DEFAULT_PORTFOLIO)} runs" in best.message
     # A mu0 given by the caller replaces the portfolio's: the runs at two mu0 become one each.
-    from jflex.design._optimise import _portfolio_runs
+    from jflex.design import preset
 
-    assert len(_portfolio_runs("portfolio", (1.0,), dict(mu0=1e-3))) == 2
+    assert len(preset(paper_problem, mu0=1e-3).solver.solver.solvers) == 2
 
 
 def test_multistart_keeps_the_lowest_cost_over_perturbed_starts(paper_problem, start):
@@ -248,19 +253,23 @@ def test_polish_continues_from_the_best_point(paper_problem, start):
         design_compensator(paper_problem, "lbfgs", start, polish=True)
 
 
-def test_default_call_resolution():
+def test_default_call_resolution(paper_problem):
     # Without G0 the default call is multi-start (DEFAULT_STARTS) and polished; with G0, one start, no polish.
-    from jflex.design import DEFAULT_STARTS
-    from jflex.design._optimise import _resolve_polish, _resolve_starts
+    from jflex.design import DEFAULT_STARTS, POLISH_OPTIONS, BarrierNewton, MultiStart, OptaxSolver, Polish, preset
 
-    assert _resolve_starts(None, "barrier-newton", False) == DEFAULT_STARTS == 5
-    assert _resolve_starts(None, "barrier-newton", True) == 1 and _resolve_starts(3, "barrier-newton", True) == 3
-    assert _resolve_starts(None, "lbfgs", False) == 1  # the other methods: one start unless asked
-    assert _resolve_polish(None, "barrier-newton", False) and not _resolve_polish(None, "barrier-newton", True)
-    assert not _resolve_polish(None, "lbfgs", False)
+    default = preset(paper_problem)
+    assert isinstance(default, Polish) and default.solver.starts == DEFAULT_STARTS == 5
+    assert {k: getattr(default.polisher, k) for k in POLISH_OPTIONS} == POLISH_OPTIONS
+    given = preset(paper_problem, G0_given=True)
+    assert isinstance(given, MultiStart) and given.starts == 1
+    assert preset(paper_problem, G0_given=True, starts=3).starts == 3
+    lbfgs = preset(paper_problem, "lbfgs")  # the other methods: one start unless asked, no polish
+    assert isinstance(lbfgs, MultiStart) and lbfgs.starts == 1 and isinstance(lbfgs.solver, OptaxSolver)
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="starts"):
-            _resolve_starts(bad, "barrier-newton", False)
+            preset(paper_problem, starts=bad)
+        with pytest.raises(ValueError, match="starts"):
+            MultiStart(BarrierNewton(), starts=bad)
 
 
 def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_problem, start):
@@ -347,3 +356,72 @@ def test_two_phase_model_equals_eager_model(paper_problem, start):
     assert int(split.stage) == int(kron.stage)
     np.testing.assert_allclose(np.asarray(split.G), np.asarray(kron.G), rtol=1e-8)
     np.testing.assert_allclose(float(split.f), float(kron.f), rtol=1e-8)
+
+
+# --------------------------------------------------------------------------- the objects behind design_compensator
+
+
+def test_constraint_objects_share_one_feasibility_test(paper_problem, start):
+    from jflex.design import CONSTRAINT_TYPES, CONSTRAINTS, PoleBound, SpectralConstraints, StabilityMargin
+
+    lam = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, start)))
+    alpha, rad = lam.real.max(), np.abs(lam).max()
+    for bound in (None, 1.01 * rad, 0.99 * rad):
+        c = SpectralConstraints(MARGIN, bound)
+        assert bool(c.is_feasible(lam)) == (alpha < -MARGIN and (bound is None or rad < bound))
+    m, b = StabilityMargin(MARGIN), PoleBound(1000.0)
+    assert float(m.of_eigenvalues(lam)) == pytest.approx(alpha + MARGIN, rel=1e-12)
+    assert float(m.value(paper_problem, start)) == pytest.approx(alpha + MARGIN, rel=1e-9)
+    assert float(b.value(paper_problem, start)) == pytest.approx((rad - 1000.0) / 1000.0, rel=1e-9)
+    assert m.barrier_term == ("log_trace", MARGIN) and b.barrier_term == ("cayley_log_trace", 1000.0)
+    assert tuple(CONSTRAINT_TYPES) == CONSTRAINTS
+    with pytest.raises(ValueError, match="margin"):
+        StabilityMargin(-1.0)
+    with pytest.raises(ValueError, match="max_pole_magnitude"):
+        SpectralConstraints(MARGIN, 0.0)
+
+
+def test_solver_objects_give_the_keyword_call(paper_problem, start):
+    # design_compensator's keywords are a preset over the objects: the same run by the object gives the
+    # same numbers; the solver alone (BarrierNewton.solve) the same end point.
+    from jflex.design import BarrierNewton, RhoContinuation, SpectralConstraints
+
+    budget = dict(max_iterations=40, max_inner=20)
+    d = design_compensator(paper_problem, None, start, **budget)
+    e = design_compensator(paper_problem, RhoContinuation(BarrierNewton(**budget), ()), start)
+    assert e.cost == d.cost and e.iterations == d.iterations and e.method == "barrier-newton"
+    out = BarrierNewton(**budget).solve(paper_problem, start, SpectralConstraints(MARGIN))
+    np.testing.assert_array_equal(np.asarray(out.G), np.asarray(d.G))
+    assert out.iterations == d.iterations and out.result == "max_steps_reached"
+    with pytest.raises(ValueError, match="mu_factor"):
+        BarrierNewton(mu_factor=2.0)
+    with pytest.raises(ValueError, match="as it is"):
+        design_compensator(paper_problem, BarrierNewton(), start, starts=2)
+    with pytest.raises(ValueError, match="two methods"):
+        design_compensator(paper_problem, "adam", start, method="lbfgs")
+
+
+def test_status_enum_and_message(default_design):
+    # The result carries a status; the words are made from it by design_message, not by the solver.
+    from jflex.design import RESULTS, design_message
+
+    d = default_design
+    assert bool(d.result == RESULTS.successful) == d.converged
+    assert bool(d.result == RESULTS.not_stationary) == (not d.converged)
+    assert d.message == design_message(d)
+    assert d.stats["iterations"] == d.iterations and d.stats["tol"] == 1e-6
+    assert d.events and d.events[-1][0] == "run"
+
+
+def test_trust_region_update():
+    import jax.numpy as jnp
+
+    from jflex.linalg import TrustRegionUpdate
+
+    u = TrustRegionUpdate(accept_ratio=0.1, shrink_to_step=False, grow_fraction=0.8, max_radius=float("inf"))
+    f, r = jnp.asarray(1.0), jnp.asarray(1.0)
+    ratio, noise = u.ratio(f, jnp.asarray(0.5), jnp.asarray(0.5))
+    assert float(ratio) == 1.0 and bool(u.accept(f, 0.5, ratio, noise))
+    assert float(u.radius(r, ratio, True, jnp.asarray(0.9))) == 2.0
+    ratio, noise = u.ratio(f, jnp.asarray(jnp.inf), jnp.asarray(0.5))
+    assert float(ratio) == -1.0 and float(u.radius(r, ratio, u.accept(f, jnp.inf, ratio, noise), 0.9)) == 0.25

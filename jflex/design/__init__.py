@@ -1,4 +1,4 @@
-"""Fast-control design: the full-state LQR (eq. 15), the fixed-order compensator's LTR problem (eq. 17-27), its closed-form derivatives, the optimisers, the KKT certificate and the robustness measures."""
+"""Fast-control design: the full-state LQR (eq. 15), the fixed-order compensator's LTR problem (eq. 17-27), its closed-form derivatives, the spectral constraints as objects, the solvers behind one interface (barrier Newton, face Newton, optax, Moerder-Calise) and one driver, the strategies that wrap them, the design result with its status and KKT certificate, and the robustness measures."""
 
 from ._active_set import ACTIVE_SET_MAX_ITERATIONS as ACTIVE_SET_MAX_ITERATIONS
 from ._active_set import BOUND_CONSTRAINTS as BOUND_CONSTRAINTS
@@ -20,6 +20,18 @@ from ._active_set import is_closed_pair as is_closed_pair
 from ._active_set import margin_pair_constraints as margin_pair_constraints
 from ._active_set import pair_invariants as pair_invariants
 from ._active_set import project_onto_face as project_onto_face
+from ._constraints import AbstractClusterConstraint as AbstractClusterConstraint
+from ._constraints import AbstractSpectralConstraint as AbstractSpectralConstraint
+from ._constraints import BoundPairProduct as BoundPairProduct
+from ._constraints import BoundPairQ as BoundPairQ
+from ._constraints import CONSTRAINT_TYPES as CONSTRAINT_TYPES
+from ._constraints import FAST_PAIR_CONSTRAINTS as FAST_PAIR_CONSTRAINTS
+from ._constraints import MarginPairProduct as MarginPairProduct
+from ._constraints import MarginPairSum as MarginPairSum
+from ._constraints import PoleBound as PoleBound
+from ._constraints import SpectralConstraints as SpectralConstraints
+from ._constraints import StabilityMargin as StabilityMargin
+from ._constraints import make_constraint as make_constraint
 from ._lqr import FullStateDesign as FullStateDesign
 from ._lqr import full_state_design as full_state_design
 from ._ltr import CompensatorStructure as CompensatorStructure
@@ -43,7 +55,7 @@ from ._ltr_derivatives import term_values as term_values
 from ._optimise import BARRIER_DEFAULTS as BARRIER_DEFAULTS
 from ._optimise import DEFAULT_PORTFOLIO as DEFAULT_PORTFOLIO
 from ._optimise import DEFAULT_STARTS as DEFAULT_STARTS
-from ._optimise import DEFECTIVE_CONDITION as DEFECTIVE_CONDITION
+from ._constraints import DEFECTIVE_CONDITION as DEFECTIVE_CONDITION
 from ._optimise import FORMULATIONS as FORMULATIONS
 from ._optimise import KKT_TOLERANCE as KKT_TOLERANCE
 from ._optimise import METHODS as METHODS
@@ -62,6 +74,36 @@ from ._optimise import perturbed_starts as perturbed_starts
 from ._optimise import phi_model as phi_model
 from ._optimise import stabilising_start as stabilising_start
 from ._optimise import sum_models as sum_models
+from ._active_set import FACE_UPDATE as FACE_UPDATE
+from ._active_set import FaceNewton as FaceNewton
+from ._active_set import FaceObjective as FaceObjective
+from ._barrier_newton import INTERIOR_UPDATE as INTERIOR_UPDATE
+from ._barrier_newton import BarrierNewton as BarrierNewton
+from ._barrier_newton import BarrierObjective as BarrierObjective
+from ._iterate import HOST_LOOP_CHUNK as HOST_LOOP_CHUNK
+from ._iterate import AbstractDesignSolver as AbstractDesignSolver
+from ._iterate import SolverOutcome as SolverOutcome
+from ._iterate import iterative_solve as iterative_solve
+from ._iterate import loop as loop
+from ._moerder_calise import MCObjective as MCObjective
+from ._moerder_calise import MoerderCalise as MoerderCalise
+from ._optax_solver import OPTAX_OPTIMISERS as OPTAX_OPTIMISERS
+from ._optax_solver import OptaxObjective as OptaxObjective
+from ._optax_solver import OptaxSolver as OptaxSolver
+from ._optimise import preset as preset
+from ._solution import RESULTS as RESULTS
+from ._solution import RUN_RESULTS as RUN_RESULTS
+from ._solution import describe_event as describe_event
+from ._solution import design_message as design_message
+from ._strategies import ACTIVE_SET_ROUNDS as ACTIVE_SET_ROUNDS
+from ._strategies import CONTINUATION_STAGE_ITERATIONS as CONTINUATION_STAGE_ITERATIONS
+from ._strategies import RELEASE_STATIONARITY as RELEASE_STATIONARITY
+from ._strategies import ActiveSet as ActiveSet
+from ._strategies import MultiStart as MultiStart
+from ._strategies import Polish as Polish
+from ._strategies import Portfolio as Portfolio
+from ._strategies import RhoContinuation as RhoContinuation
+from ._strategies import decades as decades
 from ._robustness import closed_loop_plant_modes as closed_loop_plant_modes
 from ._robustness import loop_state_space as loop_state_space
 from ._robustness import margins_from_sigma as margins_from_sigma

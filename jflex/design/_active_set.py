@@ -41,55 +41,55 @@ multipliers nu >= 0 (a KKT point of the inequality problem), when the trust
 region collapses, or at the iteration limit. Whether the result is a KKT point
 is then decided by `jflex.kkt_residual`, which differentiates J and the
 constraints by autodiff (independently of the closed forms used here).
+
+The constraints are the objects of `jflex.design` (`StabilityMargin`, `PoleBound` and their
+cluster forms, keyed by the names of `CONSTRAINTS`); `FaceNewton` is the method behind the solver
+interface of `jflex.design.iterative_solve` (one compiled while loop), with the acceptance and
+radius update `FACE_UPDATE` of the trust-region update the interior point shares; `face_newton`
+is its function form; the rounds around it are `jflex.design.ActiveSet`.
 """
 
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Complex, Float
+from jaxtyping import Array, ArrayLike, Float
 
-from ..linalg import trust_region_step
+from ..linalg import TrustRegionUpdate, trust_region_step
+from ._iterate import AbstractDesignSolver, SolverOutcome, iterative_solve
+from ._constraints import (
+    BOUND_CONSTRAINTS,
+    CLUSTER_FORMS,
+    CONSTRAINTS,
+    FAST_PAIR_CONSTRAINTS,
+    PAIR_CONSTRAINTS,
+    SINGLE_CONSTRAINTS,
+    SpectralConstraints,
+    _pair_basis,
+    _pair_order,
+    _tracked,
+    bound_pair_constraints,
+    eigenvalue_conditions,
+    eigenvalue_derivatives,
+    is_closed_pair,
+    make_constraint,
+    margin_pair_constraints,
+    pair_invariants,
+)
 from ._ltr import LTRProblem, _check_gain, closed_loop
 from ._ltr_derivatives import EigenFactor, derivatives, eigen_factor
 
-#: The constraints the phase can hold as equalities, in their fixed order: the margin on the rightmost
-#: eigenvalue, or on the rightmost pair as a cluster (`PAIR_CONSTRAINTS`), and the pole-magnitude bound
-#: on the largest eigenvalue, or on the largest pair as a cluster (`FAST_PAIR_CONSTRAINTS`).
-CONSTRAINTS = ("margin", "pair_sum", "pair_product", "pole_magnitude", "fast_pair_product", "fast_pair_q")
-
-#: The margin on the two rightmost eigenvalues lambda_1, lambda_2 as a cluster, s = lambda_1 + lambda_2 and
-#: p = lambda_1 lambda_2 (smooth in G where the two coalesce, unlike Re lambda_1): both lie at or left of
-#: -margin iff c_sum = s / 2 + margin <= 0 and c_product = -q(-margin) / margin^2 <= 0, with
-#: q(z) = z^2 - s z + p = (z - lambda_1)(z - lambda_2). (Complex pair: c_product < 0 whenever c_sum < 0 or the
-#: pair is not real; two real eigenvalues: the vertex and q at -margin.)
-PAIR_CONSTRAINTS = ("pair_sum", "pair_product")
-
-#: The bound on the two eigenvalues of largest magnitude as a cluster (s, p as above): by the Jury
-#: (Schur-Cohn) test of z^2 - s z + p, both lie in |z| <= bound iff c_fast_product = (p - bound^2) / bound^2
-#: <= 0 and c_fast_q = (bound |s| - bound^2 - p) / bound^2 <= 0 (the latter, with s < 0, is q(-bound) >= 0).
-#: Smooth where the pair coalesces into a double real pole on the bound (|s| is smooth: s ~ -2 bound).
-FAST_PAIR_CONSTRAINTS = ("fast_pair_product", "fast_pair_q")
-
-#: The constraints held on the largest eigenvalue(s): the bound, in either form.
-BOUND_CONSTRAINTS = ("pole_magnitude",) + FAST_PAIR_CONSTRAINTS
-
-#: Each constraint held on one eigenvalue, with the cluster form that replaces it where that eigenvalue
-#: is about to coalesce with another.
-CLUSTER_FORMS = (("margin", PAIR_CONSTRAINTS), ("pole_magnitude", FAST_PAIR_CONSTRAINTS))
-SINGLE_CONSTRAINTS = tuple(single for single, _ in CLUSTER_FORMS)
+__all__ = ["BOUND_CONSTRAINTS", "CLUSTER_FORMS", "CONSTRAINTS", "FAST_PAIR_CONSTRAINTS", "PAIR_CONSTRAINTS",
+           "SINGLE_CONSTRAINTS", "bound_pair_constraints", "eigenvalue_conditions", "eigenvalue_derivatives",
+           "is_closed_pair", "margin_pair_constraints", "pair_invariants"]
 
 #: The constraints of `face_newton` unless told.
 DEFAULT_ACTIVE = ("margin", "pole_magnitude")
-
-#: Newton steps on the invariant-subspace equation of a pair (from the subspace at the point
-#: itself: exact first and second derivatives there, values converged to rounding nearby).
-PAIR_SUBSPACE_STEPS = 4
 
 #: Where the projection puts each active constraint: c_i = -1e-10 (1 / time for the margin,
 #: relative for the bound), inside the feasibility tests of `jflex.design_compensator` (1e-9 relative).
@@ -122,119 +122,14 @@ def _eigen_pieces(problem: LTRProblem, factor: EigenFactor):
     return factor.Vinv @ problem.B_aug, problem.C_aug @ factor.V
 
 
-def eigenvalue_derivatives(
-    lam: Complex[Array, " n"], beta: Complex[Array, "n p"], gamma: Complex[Array, "q n"], k
-) -> tuple[Complex[Array, " pq"], Complex[Array, "pq pq"]]:
-    """First and second derivatives of a simple eigenvalue lambda_k of A~ - B~ G C~ with respect to G.
-
-    With dA_c = -B~ E C~ and the eigen basis A_c = W diag(lambda) W^-1:
-
-        d lambda_k = -(beta E gamma)_kk,
-        d2 lambda_k = 2 sum_{j != k} (beta E gamma)_kj (beta E gamma)_jk / (lambda_k - lambda_j).
-
-    Arguments:
-        lam: the eigenvalues.
-        beta, gamma: `W^-1 B~` and `C~ W`.
-        k: the index of a simple eigenvalue (may be traced).
-
-    Returns:
-        (gradient, Hessian), complex, over the row-major vec of G.
-    """
-    n = lam.shape[0]
-    gradient = -(beta[k][:, None] * gamma[:, k][None, :]).ravel()
-    others = jnp.arange(n) != k
-    w = jnp.where(others, 1.0 / jnp.where(others, lam[k] - lam, 1.0), 0.0)
-    X = (beta[k][None, :, None] * gamma.T[:, None, :]).reshape(n, -1)  # X_j[ab] = beta_ka gamma_bj
-    Y = (beta[:, :, None] * gamma[:, k][None, None, :]).reshape(n, -1)  # Y_j[cd] = beta_jc gamma_dk
-    H = X.T @ (w[:, None] * Y)
-    return gradient, H + H.T
-
-
-def _tracked(lam):
-    """Indices of the rightmost eigenvalue and of the largest in magnitude (upper one of a pair)."""
-    km = jnp.argmax(jnp.real(lam) + 1e-12 * jnp.imag(lam))
-    kf = jnp.argmax(jnp.abs(lam) + 1e-12 * jnp.imag(lam))
-    return km, kf
-
-
-def _pair_order(lam, cluster):
-    """Eigenvalue indices, the cluster's pair first: by real part ("slow") or by magnitude ("fast")."""
-    return jnp.argsort(-jnp.real(lam) if cluster == "slow" else -jnp.abs(lam))
-
-
-def eigenvalue_conditions(factor: EigenFactor) -> Float[Array, " n"]:
-    """Condition number |w_k| |v_k| / |v_k^H w_k| of every eigenvalue (large where two are about to coalesce)."""
-    return jnp.linalg.norm(factor.V, axis=0) * jnp.linalg.norm(factor.Vinv, axis=1)
-
-
-def is_closed_pair(lam, cluster: str) -> bool:
-    """Whether the cluster's two eigenvalues (`_pair_order`) are a conjugate pair or two real ones (concrete lam).
-
-    Only then is the pair's invariant subspace real and its cluster constraints defined.
-    """
-    lam = np.asarray(lam)
-    l1, l2 = lam[np.asarray(_pair_order(lam, cluster))[:2]]
-    return bool((l1.imag == 0 and l2.imag == 0) or l1 == np.conj(l2))
-
-
-def _pair_basis(factor: EigenFactor, cluster: str = "slow"):
-    """An orthogonal U whose first two columns span the invariant subspace of a pair of eigenvalues.
-
-    The pair: the two rightmost eigenvalues (``cluster="slow"``) or the two of largest magnitude
-    ("fast"). The range of the pair's spectral projector W[:, pair] W^-1[pair, :] (real for a conjugate
-    pair or two real eigenvalues). Near a coalescence the projector loses about log10(condition) digits
-    to cancellation; `pair_invariants` refines the subspace.
-    """
-    idx = _pair_order(factor.lam, cluster)[:2]
-    P = jnp.real(factor.V[:, idx] @ factor.Vinv[idx, :])
-    U1 = jnp.linalg.svd(P)[0][:, :2]
-    return jnp.linalg.qr(U1, mode="complete")[0]
-
-
-def pair_invariants(A_c: Float[Array, "n n"], U: Float[Array, "n n"]) -> Float[Array, " 2"]:
-    """(s, p): trace and determinant of A_c on its invariant subspace near span U[:, :2].
-
-    In the basis U, T = U^T A_c U; the invariant subspace is span(U1 + U2 X) with X solving the Riccati
-    equation T21 + T22 X - X T11 - X T12 X = 0 (`PAIR_SUBSPACE_STEPS` Newton steps from X = 0), and
-    A_c acts on it as M = T11 + T12 X. Smooth in A_c (differentiable by JAX to any order) while the pair
-    stays apart from the other eigenvalues, whether or not its two eigenvalues coalesce.
-    """
-    T = U.T @ A_c @ U
-    T11, T12, T21, T22 = T[:2, :2], T[:2, 2:], T[2:, :2], T[2:, 2:]
-    k = T22.shape[0]
-    X = jnp.zeros((k, 2), T.dtype)
-    for _ in range(PAIR_SUBSPACE_STEPS):
-        F = T21 + T22 @ X - X @ T11 - X @ T12 @ X
-        op = jnp.kron(T22 - X @ T12, jnp.eye(2)) - jnp.kron(jnp.eye(k), (T11 + T12 @ X).T)
-        X = X + jnp.linalg.solve(op, -F.ravel()).reshape(k, 2)
-    M = T11 + T12 @ X
-    return jnp.stack([jnp.trace(M), jnp.linalg.det(M)])
-
-
-def _pair_scale(margin):
-    return margin * margin if margin > 0 else 1.0
-
-
-def margin_pair_constraints(s, p, margin):
-    """(c_sum, c_product) of `PAIR_CONSTRAINTS`: both roots of z^2 - s z + p have Re z <= -margin iff both <= 0."""
-    return s / 2 + margin, -(margin * margin + s * margin + p) / _pair_scale(margin)
-
-
-def bound_pair_constraints(s, p, bound):
-    """(c_fast_product, c_fast_q) of `FAST_PAIR_CONSTRAINTS`: both roots of z^2 - s z + p (real s, p) lie in
-    |z| <= bound iff both <= 0 (the Jury test)."""
-    b2 = bound * bound
-    return (p - b2) / b2, (bound * jnp.abs(s) - b2 - p) / b2
+def _objects(active, margin, bound):
+    return [make_constraint(name, margin, bound) for name in active]
 
 
 def _cluster_values(problem, G, U, margin, bound, names):
     """The cluster constraints ``names`` (all of one cluster, the pair spanning U[:, :2]) at G."""
     s, p = pair_invariants(closed_loop(problem, G), U)
-    if names[0] in PAIR_CONSTRAINTS:
-        c = dict(zip(PAIR_CONSTRAINTS, margin_pair_constraints(s, p, margin)))
-    else:
-        c = dict(zip(FAST_PAIR_CONSTRAINTS, bound_pair_constraints(s, p, bound)))
-    return jnp.stack([c[name] for name in names])
+    return jnp.stack([c.from_invariants(s, p) for c in _objects(names, margin, bound)])
 
 
 def _clusters(active):
@@ -251,22 +146,15 @@ def constraint_values(problem: LTRProblem, G, margin, bound, active: tuple[str, 
     """c_i(G) of the names in ``active``, over all eigenvalues (``bound`` may be None if not active).
 
     The cluster constraints are those of the two rightmost eigenvalues (`PAIR_CONSTRAINTS`) and of the
-    two largest (`FAST_PAIR_CONSTRAINTS`).
+    two largest (`FAST_PAIR_CONSTRAINTS`); the others are `of_eigenvalues` of their objects.
     """
     factor = eigen_factor(closed_loop(problem, G))
     lam = factor.lam
     cluster_c = {}
     for cluster, names in _clusters(active):
         cluster_c.update(zip(names, _cluster_values(problem, G, _pair_basis(factor, cluster), margin, bound, names)))
-    out = []
-    for name in active:
-        if name == "margin":
-            out.append(jnp.max(jnp.real(lam)) + margin)
-        elif name in cluster_c:
-            out.append(cluster_c[name])
-        else:
-            out.append((jnp.max(jnp.abs(lam)) - bound) / bound)
-    return jnp.stack(out)
+    return jnp.stack([cluster_c[c.name] if c.name in cluster_c else c.of_eigenvalues(lam)
+                      for c in _objects(active, margin, bound)])
 
 
 def _feasible(problem, G, margin, bound, active):
@@ -283,13 +171,8 @@ def _feasible(problem, G, margin, bound, active):
             held |= set(cluster)
     ok = jnp.all(constraint_values(problem, G, margin, bound, tuple(n for n in CONSTRAINTS if n in held)) <= 0)
     ok = ok & jnp.all(jnp.isfinite(G))
-    re, rad = jnp.sort(jnp.real(lam)), jnp.sort(jnp.abs(lam))
-    ok = ok & (re[-3 if held & set(PAIR_CONSTRAINTS) else -1] < -margin)
-    if held & set(FAST_PAIR_CONSTRAINTS):
-        ok = ok & (rad[-3] <= bound)
-    elif bound is not None:
-        ok = ok & (rad[-1] <= bound)
-    return ok
+    return ok & SpectralConstraints(margin, bound).is_feasible_beside_pairs(
+        lam, bool(held & set(PAIR_CONSTRAINTS)), bool(held & set(FAST_PAIR_CONSTRAINTS)))
 
 
 def face_constraints(
@@ -306,9 +189,8 @@ def face_constraints(
         second: also the Hessians (zeros otherwise).
 
     Returns:
-        `FaceConstraints` (c_m = Re lambda_m + margin, c_f = (|lambda_f| - bound) / bound, and the
-        clusters' constraints (`PAIR_CONSTRAINTS`, `FAST_PAIR_CONSTRAINTS`), differentiated by JAX
-        through `pair_invariants`).
+        `FaceConstraints`: the single-eigenvalue constraints by their ``face_parts`` (eigenvalue
+        perturbation theory), the clusters' constraints differentiated by JAX through `pair_invariants`.
     """
     lam = factor.lam
     beta, gamma = _eigen_pieces(problem, factor)
@@ -328,25 +210,11 @@ def face_constraints(
         for i, name in enumerate(names):
             cluster_parts[name] = (vals[i], grads_c[i], None if hess_c is None else hess_c[i])
     values, grads, hessians = [], [], []
-    for name in active:
-        if name in cluster_parts:
-            value, grad, hess = cluster_parts[name]
-            values.append(value)
-            grads.append(grad)
-            hessians.append(hess)
-        elif name == "margin":
-            g, H = eigenvalue_derivatives(lam, beta, gamma, km)
-            values.append(jnp.real(lam[km]) + margin)
-            grads.append(jnp.real(g))
-            hessians.append(jnp.real(H))
-        else:
-            g, H = eigenvalue_derivatives(lam, beta, gamma, kf)
-            r = jnp.abs(lam[kf])
-            d1 = jnp.real(jnp.conj(lam[kf]) * g) / r
-            d2 = (jnp.real(jnp.outer(jnp.conj(g), g)) + jnp.real(jnp.conj(lam[kf]) * H)) / r - jnp.outer(d1, d1) / r
-            values.append((r - bound) / bound)
-            grads.append(d1 / bound)
-            hessians.append(d2 / bound)
+    for c in _objects(active, margin, bound):
+        value, grad, hess = cluster_parts[c.name] if c.name in cluster_parts else c.face_parts(lam, beta, gamma, km, kf)
+        values.append(value)
+        grads.append(grad)
+        hessians.append(hess)
     jac = jnp.stack([s * g for g in grads], axis=1)
     if second and hessians:
         hess = jnp.stack([s[:, None] * H * s[None, :] for H in hessians])
@@ -423,19 +291,63 @@ INITIAL_RADIUS = 1e-2
 MIN_RADIUS = 1e-13
 
 
-@eqx.filter_jit
-def _face_newton_loop(problem, G0, margin, bound, max_iterations, tol, active: tuple[str, ...]):
-    G0, _ = project_onto_face(problem, G0, margin, bound, active)
-    point0 = _face_point(problem, G0, margin, bound, active)
+#: The face method's acceptance and radius update: accept at ratio > 0.1 (and a feasible trial point),
+#: else shrink to a quarter; double above 0.75 with the step at more than 0.8 of the radius.
+FACE_UPDATE = TrustRegionUpdate(accept_ratio=0.1, shrink_ratio=0.1, shrink=0.25, shrink_to_step=False,
+                                grow_ratio=0.75, grow_fraction=0.8, max_radius=float("inf"), noise=0.0)
 
-    def converged(pt):
-        red = _reduce(pt)
-        return (red.stationarity <= tol) & jnp.all(red.nu >= 0)
 
-    def cond(st):
-        return (~st.done) & (st.iterations < max_iterations)
+class FaceObjective(eqx.Module):
+    """J on the face of the ``active`` constraints of one problem (margin, bound: Python floats)."""
 
-    def body(st):
+    problem: LTRProblem
+    margin: float
+    bound: float | None
+    active: tuple = eqx.field(static=True)
+
+
+def _converged(pt, tol):
+    red = _reduce(pt)
+    return (red.stationarity <= tol) & jnp.all(red.nu >= 0)
+
+
+class FaceNewton(AbstractDesignSolver):
+    """Trust-region Newton on the face of the active constraints (module docstring).
+
+    Fields:
+        max_iterations: iteration limit.
+        tol: the face stationarity at which to stop (relative, as `jflex.kkt_residual`).
+        initial_radius: the trust radius of the first step (relative coordinates).
+        min_radius: below it the region has collapsed (the run stops, ``stalled``).
+        update: the acceptance and radius update (`jflex.linalg.TrustRegionUpdate`).
+    """
+
+    max_iterations: Any = ACTIVE_SET_MAX_ITERATIONS
+    tol: float = FACE_TOLERANCE
+    initial_radius: float = INITIAL_RADIUS
+    min_radius: float = MIN_RADIUS
+    update: TrustRegionUpdate = FACE_UPDATE
+    driver: ClassVar[str] = "while"
+    name: ClassVar[str] = "face-newton"
+
+    def __check_init__(self):
+        if isinstance(self.max_iterations, (int, np.integer)) and self.max_iterations < 0:
+            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
+        if isinstance(self.tol, (int, float)) and not self.tol > 0:
+            raise ValueError(f"tol must be > 0, got {self.tol}")
+
+    def compiled(self):
+        return eqx.tree_at(lambda s: s.max_iterations, self, jnp.asarray(self.max_iterations))
+
+    def init(self, objective, G0):
+        problem, margin, bound, active = objective.problem, objective.margin, objective.bound, objective.active
+        G0, _ = project_onto_face(problem, G0, margin, bound, active)
+        point0 = _face_point(problem, G0, margin, bound, active)
+        return _FaceState(point0, jnp.asarray(self.initial_radius), jnp.asarray(0), jnp.asarray(0),
+                          _converged(point0, self.tol), jnp.asarray(False))
+
+    def step(self, objective, st):
+        problem, margin, bound, active = objective.problem, objective.margin, objective.bound, objective.active
         pt = st.point
         red = _reduce(pt)
         y = trust_region_step(red.g, red.H, st.radius)
@@ -443,20 +355,27 @@ def _face_newton_loop(problem, G0, margin, bound, max_iterations, tol, active: t
         trial, _ = project_onto_face(problem, pt.G * (1.0 + (red.Z @ y).reshape(pt.G.shape)), margin, bound, active)
         feasible = _feasible(problem, trial, margin, bound, active)
         new = _face_point(problem, trial, margin, bound, active, skip_fallback=~feasible)
-        ratio = jnp.where(predicted > 0, (pt.J - new.J) / predicted, -1.0)
-        accept = feasible & jnp.isfinite(new.J) & (new.J > 0) & (ratio > 0.1)
-        grow = accept & (ratio > 0.75) & (jnp.linalg.norm(y) > 0.8 * st.radius)
-        radius = jnp.where(accept, jnp.where(grow, 2.0 * st.radius, st.radius), 0.25 * st.radius)
+        ratio, in_noise = self.update.ratio(pt.J, new.J, predicted)
+        accept = feasible & jnp.isfinite(new.J) & (new.J > 0) & self.update.accept(pt.J, new.J, ratio, in_noise)
+        radius = self.update.radius(st.radius, ratio, accept, jnp.linalg.norm(y))
         point = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, pt)
-        stalled = radius < MIN_RADIUS
+        stalled = radius < self.min_radius
         return _FaceState(point, radius, st.iterations + 1, st.accepted + accept,
-                          converged(point) | stalled, stalled)
+                          _converged(point, self.tol) | stalled, stalled)
 
-    st = _FaceState(point0, jnp.asarray(INITIAL_RADIUS), jnp.asarray(0), jnp.asarray(0), converged(point0),
-                    jnp.asarray(False))
-    st = jax.lax.while_loop(cond, body, st)
-    red = _reduce(st.point)
-    return st, red
+    def terminate(self, objective, st):
+        return st.done | (st.iterations >= self.max_iterations)
+
+    def postprocess(self, objective, st):
+        red = _reduce_jit(st.point)
+        result = ("trust_region_collapsed" if bool(st.stalled) else "successful" if bool(st.done)
+                  else "max_steps_reached")
+        return SolverOutcome(G=st.point.G, iterations=int(st.iterations), result=result, history=red, state=st)
+
+
+@eqx.filter_jit
+def _reduce_jit(pt):
+    return _reduce(pt)
 
 
 class FaceResult(NamedTuple):
@@ -523,7 +442,7 @@ def face_newton(
     Returns:
         A `FaceResult`. Compiled once per problem shape, active set, margin, bound and tol (the
         last three static); not vmap-compatible as a whole (the dict of multipliers, host checks),
-        its loop `_face_newton_loop` is.
+        its loop (`FaceNewton` under `jflex.design.loop`) is.
     """
     t0 = time.perf_counter()
     G = _check_gain(problem, G)
@@ -545,7 +464,9 @@ def face_newton(
     if not margin >= 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
     bound = None if max_pole_magnitude is None else float(max_pole_magnitude)
-    st, red = _face_newton_loop(problem, G, float(margin), bound, jnp.asarray(int(max_iterations)), float(tol), active)
+    out = iterative_solve(FaceNewton(max_iterations=int(max_iterations), tol=float(tol)),
+                          FaceObjective(problem, float(margin), bound, active), G)
+    st, red = out.state, out.history
     nu = np.asarray(red.nu)
     converged = bool(red.stationarity <= tol) and bool(np.all(nu >= 0))
     return FaceResult(

@@ -398,6 +398,20 @@ class SpectralConstraints(eqx.Module):
             ok = ok & ((rad < self.max_pole_magnitude) if rtol == 0.0 else (rad <= self.max_pole_magnitude * (1 + rtol)))
         return ok
 
+    def is_feasible_beside_pairs(self, lam, slow_pair: bool, fast_pair: bool):
+        """The test on the eigenvalues that the face method's cluster constraints do not hold: with the
+        margin's cluster active its two eigenvalues are left out of the margin test (alpha of the rest
+        < -margin), with the bound's cluster its two out of the bound test (max |lambda| of the rest
+        <= bound). Near a coalescence the computed eigenvalues of the pair carry errors of order
+        sqrt(eps |A_c|): the pair's test is its cluster constraints'."""
+        re, rad = jnp.sort(jnp.real(lam)), jnp.sort(jnp.abs(lam))
+        ok = re[-3 if slow_pair else -1] < -self.margin
+        if fast_pair:
+            ok = ok & (rad[-3] <= self.max_pole_magnitude)
+        elif self.max_pole_magnitude is not None:
+            ok = ok & (rad[-1] <= self.max_pole_magnitude)
+        return ok
+
     def barrier_terms(self, formulation: str = "margin"):
         """The interior point's barrier terms (`jflex.design.term_values`) after J's: the margin's (the
         "shifted" formulation puts the margin into J and a log trace at shift 0 instead) and the bound's."""

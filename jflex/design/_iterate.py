@@ -47,9 +47,21 @@ class SolverOutcome(eqx.Module):
 
 
 class AbstractDesignSolver(eqx.Module):
-    """The interface of the compensator solvers (module docstring)."""
+    """The interface of the compensator solvers (module docstring).
+
+    A solver also says what it minimises: ``objective(problem, G0, constraints, formulation)`` builds
+    its objective, and `solve` runs it with `iterative_solve`; ``name`` labels its runs.
+    """
 
     driver: ClassVar[str] = "while"
+    name: ClassVar[str] = "solver"
+
+    def objective(self, problem, G0, constraints, formulation: str = "margin"):
+        raise NotImplementedError
+
+    def solve(self, problem, G0, constraints, formulation: str = "margin", *, on_chunk=None) -> SolverOutcome:
+        """One run on ``problem`` from G0 under ``constraints`` (`jflex.design.SpectralConstraints`)."""
+        return iterative_solve(self, self.objective(problem, G0, constraints, formulation), G0, on_chunk=on_chunk)
 
     def init(self, objective, G0):
         raise NotImplementedError

@@ -1,0 +1,425 @@
+"""The interior point: barrier Newton on phi_mu(G) = J(G) + mu B(G) (paper Section 3, eq. 21-23).
+
+    phi_mu(G) = J(G) + mu * B(G),   B = log trace X_m + [log trace X_r],
+
+where X_m solves (A_c + margin I) X + X (A_c + margin I)^T + I = 0 (finite iff the margin holds) and X_r
+the Lyapunov equation of the Cayley transform of A_c / max_pole_magnitude (finite iff all poles lie
+inside that disc): the barrier terms of the `jflex.design.SpectralConstraints`. phi is minimised for a
+decreasing sequence of mu by a trust-region Newton method with the exact Hessian (the closed forms of
+`jflex.design.derivatives`), in coordinates relative to the gains of each stage. Every trial point that
+violates a constraint is rejected.
+
+`BarrierNewton` is the solver (`jflex.design.AbstractDesignSolver`; driven in compiled chunks by
+`jflex.design.iterative_solve`); `barrier_newton_run` runs the same loop in a `lax.while_loop` for callers
+inside a compiled batch (`jflex.batch`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from ..linalg import TrustRegionUpdate, solve_lyapunov
+from ..linalg import trust_region_step_eigh as _trust_region_step_eigh
+from ._constraints import SpectralConstraints
+from ._iterate import AbstractDesignSolver, SolverOutcome, iterative_solve, loop
+from ._ltr import LTRProblem, closed_loop, ltr_cost
+from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
+
+#: The interior point's acceptance and radius update: accept at ratio > 1e-4 (or within 100 eps |phi|
+#: of stationarity), shrink to a quarter of min(|p|, radius) below 0.25, double (at most 10) above 0.75.
+INTERIOR_UPDATE = TrustRegionUpdate(accept_ratio=1e-4, shrink_ratio=0.25, shrink=0.25, shrink_to_step=True,
+                                    grow_ratio=0.75, grow_fraction=0.99, max_radius=10.0, noise=100.0)
+
+
+
+def _eigvals(M):
+    """Eigenvalues for feasibility tests only (no derivative flows through them)."""
+    return jnp.linalg.eigvals(jax.lax.stop_gradient(M))
+
+
+def is_feasible(obj, G, margin, max_pole_magnitude):
+    """Whether G is finite and meets the margin (and the bound): `SpectralConstraints.is_feasible`."""
+    ev = _eigvals(closed_loop(obj.problem, G))
+    return SpectralConstraints(margin, max_pole_magnitude).is_feasible(ev) & jnp.all(jnp.isfinite(G))
+
+
+def _barrier(problem, G, margin, max_pole_magnitude):
+    n = problem.A_aug.shape[0]
+    eye = jnp.eye(n)
+    Ac = closed_loop(problem, G)
+    X = solve_lyapunov(Ac + margin * eye, eye, check=False)
+    b = jnp.log(jnp.trace(X))
+    if max_pole_magnitude is not None:
+        b = b + jnp.log(jnp.trace(solve_lyapunov(cayley_transform(Ac, max_pole_magnitude), eye, check=False)))
+    return b
+
+
+def _phi(problem, G, mu, formulation, margin, max_pole_magnitude):
+    """phi(G, mu): J (J of the shifted loop for "shifted") plus mu times the barrier; inf where infeasible."""
+    ok = is_feasible(problem, G, margin, max_pole_magnitude)
+    # Infeasible points are mapped to a fixed stable loop before the solves so
+    # that no NaN is produced; their value is then replaced by inf.
+    Gs = jnp.where(ok, G, jax.lax.stop_gradient(problem.G_safe))
+    if formulation == "shifted":
+        value = ltr_cost(problem.problem, Gs, shift=margin, check=False)
+        if max_pole_magnitude is not None:
+            value = value + mu * _barrier(problem.problem, Gs, 0.0, max_pole_magnitude)
+    else:
+        value = ltr_cost(problem.problem, Gs, check=False) + mu * _barrier(
+            problem.problem, Gs, margin, max_pole_magnitude)
+    return jnp.where(ok & jnp.isfinite(value) & (value > 0), value, jnp.inf)
+
+
+class Objective(eqx.Module):
+    """The problem and a feasible gain (used in place of infeasible trial points)."""
+
+    problem: LTRProblem
+    G_safe: Array
+
+
+def _autodiff_model(phi):
+    """model(G, mu) -> (phi, grad phi, Hessian (k, k)) by ``jax.value_and_grad`` and ``jax.hessian``.
+
+    The reference against which the tests check the closed forms of `phi_model`.
+    """
+    vg = jax.value_and_grad(phi)
+    hess = jax.hessian(phi)
+
+    def model(G, mu):
+        f, g = vg(G, mu)
+        return f, g, hess(G, mu).reshape(G.size, G.size)
+
+    return model
+
+
+def _factor_below(problem, G, bound):
+    """(eigen_factor of the closed loop at G, whether G is finite and every Re lambda < bound)."""
+    factor = eigen_factor(closed_loop(problem, G))
+    return factor, (jnp.max(factor.lam.real) < bound) & jnp.all(jnp.isfinite(G))
+
+
+class _Model(eqx.Module):
+    """A model of phi evaluated in two phases (see `_trust_region_loop`).
+
+    ``value(G, mu) -> (phi, aux)``, phi = inf where infeasible, and
+    ``derivatives(G, mu, aux) -> (phi, gradient, Hessian (k, k))``, the value
+    repeated (the second phase may recompute it more accurately). Calling the
+    model runs both.
+    """
+
+    value: Any = eqx.field(static=True)
+    derivatives: Any = eqx.field(static=True)
+
+    def __call__(self, G, mu):
+        f, aux = self.value(G, mu)
+        return self.derivatives(G, mu, aux)
+
+
+def _as_model(model) -> _Model:
+    """A `_Model`; a plain model(G, mu) -> (phi, gradient, Hessian) is evaluated whole in the first phase."""
+    if isinstance(model, _Model):
+        return model
+
+    def value(G, mu):
+        out = model(G, mu)
+        return out[0], out
+
+    return _Model(value, lambda G, mu, out: out)
+
+
+def phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
+    """The `_Model` of `_phi`, the same function (inf where infeasible).
+
+    The derivatives are the closed forms of `jflex.design`: one
+    eigendecomposition of the closed loop serves the feasibility test, J, the
+    margin barrier and the pole-magnitude barrier (``solver``, see
+    `jflex.design.derivatives`). The first phase
+    (`jflex.design.term_values`) costs the eigendecomposition and one
+    Lyapunov solve per term, about a third of the whole; the second
+    (`term_derivatives`) adds the adjoint solves, the Hessians and, where the
+    eigen basis is not accurate, the Kronecker fallback.
+    """
+    # The terms of `_phi`: J (shifted: at the margin) and the barriers of `_barrier` times mu (shifted: at margin 0).
+    constraints = SpectralConstraints(margin, max_pole_magnitude)
+    terms = ((("cost", margin),) if formulation == "shifted" else (("cost", 0.0),)) + constraints.barrier_terms(
+        formulation)
+
+    def phi_of(values, mu, ok):
+        f = values[0] + mu * sum(values[1:])
+        return jnp.where(ok & jnp.isfinite(f) & (f > 0), f, jnp.inf)
+
+    def value(G, mu):
+        factor = eigen_factor(closed_loop(obj.problem, G))
+        ok = constraints.is_feasible(factor.lam) & jnp.all(jnp.isfinite(G))
+        # Infeasible points are mapped to the feasible G_safe before the solves (no NaN); their value is inf.
+        Gs, factor = jax.lax.cond(ok, lambda: (G, factor),
+                                  lambda: (obj.G_safe, eigen_factor(closed_loop(obj.problem, obj.G_safe))))
+        if solver == "kron":  # the reference: everything in the first phase
+            parts = derivatives(obj.problem, Gs, terms, solver="kron")
+            return phi_of(tuple(v for v, _, _ in parts), mu, ok), (Gs, factor, ok, parts)
+        first = term_values(obj.problem, Gs, terms, factor)
+        return phi_of(first.values, mu, ok), (Gs, factor, ok, first)
+
+    def derivatives_of(G, mu, aux):
+        Gs, factor, ok, first = aux
+        parts = first if solver == "kron" else term_derivatives(obj.problem, Gs, terms, factor, first,
+                                                                solver=solver, skip_fallback=~ok)
+        (f, g, H), *barriers = parts
+        for _, gb, Hb in barriers:
+            g, H = g + mu * gb, H + mu * Hb
+        return phi_of(tuple(v for v, _, _ in parts), mu, ok), g, H
+
+    return _Model(value, derivatives_of)
+
+
+# --------------------------------------------------------------------------- trust-region Newton
+
+
+def _scaled_eigh(H, scale):
+    """The eigendecomposition of the Hessian in the coordinates G / scale (symmetrised)."""
+    s = scale.ravel()
+    Hx = H * jnp.outer(s, s)
+    return jnp.linalg.eigh(0.5 * (Hx + Hx.T))
+
+
+class _TRState(eqx.Module):
+    G: Array
+    f: Array
+    g: Array
+    H: Array
+    mu: Array
+    radius: Array
+    scale: Array
+    stage_iter: Array
+    iterations: Array
+    stage: Array
+    stationarity: Array
+    stalled: Array
+    eigh: tuple  # (e, V) of the Hessian in the coordinates G / scale
+
+
+def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_iterations, max_stages,
+                       update=None):
+    """(init, cond, body) of the interior-point / trust-region Newton loop on phi(G, mu).
+
+    ``model(G, mu)`` returns (phi, grad phi, Hessian of phi as a (k, k) matrix),
+    phi = inf at infeasible G; a `_Model` is evaluated in two phases: the value
+    at every trial point, the derivatives only where it is accepted (about a
+    quarter of the trial points is rejected). The state carries phi, its
+    derivatives and the eigendecomposition of the scaled Hessian at the current
+    iterate (a rejected step shrinks the region and reuses it): each iteration
+    evaluates the model once, at the trial point, and again only when mu
+    changes. Under vmap the conditionals become selects and every phase is
+    computed.
+
+    The step is the exact trust-region step of the scaled model; its acceptance and the radius
+    update are ``update`` (`jflex.linalg.TrustRegionUpdate`, default `INTERIOR_UPDATE`). `BarrierNewton`
+    is this loop behind the solver interface of `jflex.design.iterative_solve`.
+    """
+
+    def rescale(G):
+        a = jnp.abs(G)
+        return a + 1e-3 * jnp.max(a) + 1e-12
+
+    model = _as_model(model)
+    update = INTERIOR_UPDATE if update is None else update
+
+    def init(G0, mu0):
+        f, g, H = model(G0, mu0)
+        scale = rescale(G0)
+        return _TRState(
+            G=G0, f=f, g=g, H=H, mu=jnp.asarray(mu0), radius=jnp.asarray(1.0), scale=scale,
+            stage_iter=jnp.asarray(0), iterations=jnp.asarray(0), stage=jnp.asarray(0),
+            stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False), eigh=_scaled_eigh(H, scale),
+        )
+
+    def cond(st):
+        done = (st.stage >= max_stages) | (st.iterations >= max_iterations) | ~jnp.isfinite(st.f)
+        return ~done
+
+    def body(st):
+        f = st.f
+        s = st.scale.ravel()
+        gx = st.g.ravel() * s
+        Hx = st.H * jnp.outer(s, s)
+        rs = jnp.linalg.norm(gx) / jnp.abs(f)
+        p = _trust_region_step_eigh(gx, st.eigh, st.radius)
+        G_new = st.G + (p * s).reshape(st.G.shape)
+        f_new, aux = model.value(G_new, st.mu)
+        pred = -(gx @ p + 0.5 * p @ Hx @ p)
+        # Next to a stationary point the predicted decrease falls below the rounding of phi and the ratio is
+        # noise: the Newton step is then taken if phi does not rise by more than its rounding (``noise``).
+        ratio, in_noise = update.ratio(f, f_new, pred)
+        accept = update.accept(f, f_new, ratio, in_noise)
+        radius = update.radius(st.radius, ratio, accept, jnp.linalg.norm(p))
+        G = jnp.where(accept, G_new, st.G)
+        current = jax.lax.cond(accept, lambda: model.derivatives(G_new, st.mu, aux), lambda: (f, st.g, st.H))
+        stalled = radius < 1e-13
+        stage_done = (rs <= inner_tol) | (st.stage_iter + 1 >= max_inner) | stalled
+        last_stage = st.mu * mu_factor < mu_final * jnp.abs(current[0])
+        # A stalled stage ends the run: the barrier point is then within rounding of the margin.
+        run_ends = last_stage | stalled | (st.stage + 1 >= max_stages) | (st.iterations + 1 >= max_iterations)
+        new_mu = stage_done & ~run_ends
+        next_mu = jnp.where(new_mu, st.mu * mu_factor, st.mu)
+        next_stage = jnp.where(stage_done, jnp.where(last_stage | stalled, max_stages, st.stage + 1), st.stage)
+        # (Under vmap this cond becomes a select: the model is then evaluated twice per iteration.)
+        f_cur, g_cur, H_cur = jax.lax.cond(new_mu, lambda: model(G, next_mu), lambda: current)
+        scale = jnp.where(stage_done, rescale(G), st.scale)
+        eigh = jax.lax.cond(accept | stage_done, lambda: _scaled_eigh(H_cur, scale), lambda: st.eigh)
+        return _TRState(
+            G=G,
+            f=f_cur,
+            g=g_cur,
+            H=H_cur,
+            mu=next_mu,
+            radius=jnp.where(stage_done, jnp.maximum(radius, 1.0), radius),
+            scale=scale,
+            stage_iter=jnp.where(stage_done, 0, st.stage_iter + 1),
+            iterations=st.iterations + 1,
+            stage=next_stage,
+            stationarity=rs,
+            stalled=stalled,
+            eigh=eigh,
+        )
+
+    return init, cond, body
+
+
+def sum_models(models):
+    """model(G, mu) -> the sums of the models' (value, gradient, Hessian); inf if any value is.
+
+    A Python sum, not a vmap: a vmap of the models inside the optimiser's loop
+    deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see `jflex.gain_schedule`).
+    """
+
+    def model(G, mu):
+        parts = [m(G, mu) for m in models]
+        return tuple(sum(x[i] for x in parts) for i in range(3))
+
+    return model
+
+
+
+
+class _FunctionObjective(eqx.Module):
+    """An objective given as ``make_model(*args)`` (the model, see `_trust_region_loop`) and mu0."""
+
+    make_model: Any = eqx.field(static=True)
+    args: Any
+    mu0: Array
+
+    def model(self):
+        return self.make_model(*self.args)
+
+
+class BarrierObjective(eqx.Module):
+    """phi_mu of `phi_model` on one problem: the problem with a feasible gain, the formulation, the
+    constraints and the first barrier weight mu0 (absolute)."""
+
+    obj: Objective
+    mu0: Array
+    formulation: str = eqx.field(static=True, default="margin")
+    constraints: SpectralConstraints = eqx.field(default_factory=lambda: SpectralConstraints(0.01))
+
+    def model(self):
+        c = self.constraints
+        return phi_model(self.obj, self.formulation, c.margin, c.max_pole_magnitude)
+
+
+class BarrierNewton(AbstractDesignSolver):
+    """Interior point with trust-region Newton steps on the exact Hessian (module docstring).
+
+    Fields:
+        mu0: the first barrier weight, relative to J at the start (mu = mu0 J(G0)).
+        mu_factor: the factor of each barrier update (0 < mu_factor <= 1).
+        mu_final: the last barrier weight, relative to phi: the run ends when mu mu_factor < mu_final |phi|.
+        inner_tol: the relative stationarity |G o grad phi| / phi that ends a stage.
+        max_inner: iterations per stage at most.
+        max_iterations: iterations of the run at most.
+        max_stages: stages at most.
+        update: the acceptance and radius update (`jflex.linalg.TrustRegionUpdate`).
+    """
+
+    mu0: float = 1e-4
+    mu_factor: float = 0.2
+    mu_final: float = 1e-10
+    inner_tol: float = 1e-9
+    max_inner: int = 60
+    max_iterations: Any = 1500
+    max_stages: int = 200
+    update: TrustRegionUpdate = INTERIOR_UPDATE
+    driver: ClassVar[str] = "chunks"
+    name: ClassVar[str] = "barrier-newton"
+
+    def __check_init__(self):
+        if isinstance(self.mu_factor, (int, float)) and not 0 < self.mu_factor <= 1:
+            raise ValueError(f"mu_factor must be in (0, 1], got {self.mu_factor}")
+        for name in ("max_inner", "max_stages"):
+            v = getattr(self, name)
+            if isinstance(v, (int, np.integer)) and v < 1:
+                raise ValueError(f"{name} must be >= 1, got {v}")
+
+    def options(self) -> dict:
+        """The options as the loop takes them."""
+        return dict(mu_factor=self.mu_factor, mu_final=self.mu_final, inner_tol=self.inner_tol,
+                    max_inner=self.max_inner, max_iterations=self.max_iterations, max_stages=self.max_stages,
+                    update=self.update)
+
+    def compiled(self):
+        # Arrays, so that a new budget or barrier weight does not recompile (mu0 is not read by the loop).
+        return eqx.tree_at(lambda s: (s.max_iterations, s.mu0), self,
+                           (jnp.asarray(self.max_iterations), jnp.asarray(self.mu0)))
+
+    def _loop(self, objective):
+        return _trust_region_loop(objective.model(), **self.options())
+
+    def init(self, objective, G0):
+        return self._loop(objective)[0](G0, objective.mu0)
+
+    def step(self, objective, state):
+        return self._loop(objective)[2](state)
+
+    def terminate(self, objective, state):
+        return ~self._loop(objective)[1](state)
+
+    def postprocess(self, objective, state):
+        limit = int(state.iterations) >= int(self.max_iterations)
+        result = "nonfinite" if not np.isfinite(float(state.f)) and not bool(state.stalled) else None
+        from ._solution import run_result_name
+
+        result = result or run_result_name(bool(state.stalled), limit)
+        events = (("run", dict(result=result, final_mu=float(state.mu), max_steps_reached=limit)),)
+        return SolverOutcome(G=state.G, iterations=int(state.iterations), result=result, events=events,
+                             history=dict(final_mu=float(state.mu), inner_stationarity=float(state.stationarity)),
+                             state=state)
+
+    def objective(self, problem: LTRProblem, G0, constraints: SpectralConstraints, formulation: str = "margin"):
+        """The `BarrierObjective` of ``problem`` from G0 (mu = mu0 J(G0))."""
+        mu0 = self.mu0 * ltr_cost(problem, G0, check=False)
+        return BarrierObjective(Objective(problem, jnp.asarray(G0)), mu0, formulation, constraints)
+
+
+def barrier_newton_run(model, G0, mu0, **loop_options):
+    """Interior-point / trust-region Newton loop in a `lax.while_loop` (jit- and vmap-compatible).
+
+    ``model(G, mu)`` as in `_trust_region_loop`; ``loop_options`` the fields of `BarrierNewton` but mu0.
+    Returns the final state.
+    """
+    return loop(BarrierNewton(**loop_options), _FunctionObjective(lambda: model, (), mu0), G0)
+
+
+def _barrier_newton_host(make_model, args, G0, mu0, loop_options, on_chunk=None):
+    """`BarrierNewton` with the model ``make_model(*args)``, driven in chunks; the final state.
+
+    ``loop_options``: (name, value) pairs of `BarrierNewton` fields (mu0 excluded); ``on_chunk`` as in
+    `jflex.design.iterative_solve`.
+    """
+    solver = BarrierNewton(**dict(loop_options))
+    return iterative_solve(solver, _FunctionObjective(make_model, args, jnp.asarray(mu0)), G0, on_chunk=on_chunk,
+                           postprocess=False)

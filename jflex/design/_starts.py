@@ -1,0 +1,157 @@
+"""Starting points: a stabilising gain by shift continuation, and seeded perturbations of a start.
+
+The barrier methods need a start inside the constraints: `stabilising_start` moves G = 0 (abscissa 0:
+the plant modes are undamped and P0 is nilpotent) to a gain with spectral abscissa below a target;
+`perturbed_starts` makes the other starting points of `jflex.design.MultiStart`.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from collections.abc import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ..linalg import spectral_abscissa
+from ._barrier_newton import _barrier_newton_host, _eigvals, _factor_below, sum_models
+from ._ltr import LTRProblem, _check_gain, closed_loop
+from ._ltr_derivatives import derivatives
+
+
+
+def stabilising_start(
+    problem: LTRProblem | Sequence[LTRProblem],
+    G0: Float[ArrayLike, "p q"] | None = None,
+    *,
+    target_abscissa: float = -0.05,
+    max_stages: int = 60,
+    inner: int = 25,
+) -> tuple[Float[Array, "p q"], bool]:
+    """A gain whose closed loop has spectral abscissa below ``target_abscissa``.
+
+    Shift continuation: for a bound c above the current abscissa, the smooth
+    function log trace X_c, (A_c(G) - c I) X + X (.)^T + I = 0, finite iff
+    alpha(A_c) < c and growing without bound as alpha -> c, is decreased by a
+    few trust-region Newton steps; then c is moved down towards the new
+    abscissa. G = 0 (the default start) has alpha = 0: the plant modes are
+    undamped and P0 is nilpotent. Given several problems (one compensator for
+    several configurations, as `jflex.multi_model_design` needs), the function
+    is the sum of theirs and alpha the largest of their abscissae.
+
+    Arguments:
+        problem: the `LTRProblem`, or a sequence of them with the same structure.
+        G0: starting gain (default zeros).
+        target_abscissa: stop when alpha(A_c) < this value (for every problem).
+        max_stages: number of shift updates at most.
+        inner: trust-region steps per shift.
+
+    Returns:
+        (G, success).
+    """
+    problems = (problem,) if isinstance(problem, LTRProblem) else tuple(problem)
+    if not problems or not all(isinstance(p, LTRProblem) for p in problems):
+        raise ValueError("stabilising_start needs an LTRProblem or a non-empty sequence of them")
+    kinds = {(p.structure.obs_indices, p.A_aug.shape, p.n_gains) for p in problems}
+    if len(kinds) != 1:
+        raise ValueError("stabilising_start: the problems must have the same structure and plant size, got "
+                         f"(obs_indices, augmented shape, gain shape) {sorted(kinds)}")
+    G = jnp.zeros(problems[0].n_gains) if G0 is None else _check_gain(problems[0], G0)
+
+    def abscissa(G):
+        return max(float(spectral_abscissa(closed_loop(p, G))) for p in problems)
+
+    for _ in range(max_stages):
+        alpha = abscissa(G)
+        if alpha < target_abscissa:
+            return G, True
+        c = alpha + max(0.1 * abs(alpha), 0.05)
+        G = _stabilise_stage(problems, G, jnp.asarray(c), inner)
+    return G, abscissa(G) < target_abscissa
+
+
+#: Spread of the log-normal perturbations of `perturbed_starts` (G * exp(spread * N(0, 1)) entrywise).
+START_SPREAD = 0.5
+#: Starting points of the default `design_compensator` call (the default start and 4 perturbations of it).
+DEFAULT_STARTS = 5
+
+
+def perturbed_starts(
+    problem: LTRProblem,
+    G0: Float[ArrayLike, "p q"],
+    n: int,
+    *,
+    seed: int = 0,
+    spread: float = START_SPREAD,
+    target_abscissa: float = -0.05,
+    max_pole_magnitude: float | None = None,
+) -> Float[Array, "k p q"]:
+    """G0 and up to n - 1 seeded log-normal perturbations of it, each made stabilising.
+
+    Each perturbation G0 * exp(spread * N(0, 1)) (entrywise, numpy's
+    ``default_rng(seed)``) is re-stabilised by `stabilising_start` (at most 30
+    shift stages) and kept if its abscissa is below ``target_abscissa`` (and,
+    if given, its poles inside ``max_pole_magnitude``); at most 4 n
+    perturbations are tried. Not jit-compatible (a Python loop of
+    `stabilising_start` calls, each compiled once per problem shape).
+
+    Arguments:
+        problem: the `LTRProblem`.
+        G0: the first start (returned first, unchanged).
+        n: the number of starts wanted (>= 1).
+        seed: the seed of the perturbations.
+        spread: standard deviation of log |G| of the perturbations.
+        target_abscissa: the abscissa each start must clear.
+        max_pole_magnitude: optional bound on every closed-loop |lambda| of a start.
+
+    Returns:
+        The starts, shape (k, p, q) with 1 <= k <= n (k < n only if too many
+        perturbations failed to stabilise).
+    """
+    n = _check_start_count(n)
+    base = _check_gain(problem, G0)
+    found = _perturbations(problem, base, 4 * n, seed=seed, spread=spread, target_abscissa=target_abscissa,
+                           max_pole_magnitude=max_pole_magnitude)
+    return jnp.asarray(np.stack([np.asarray(base)] + list(itertools.islice(found, n - 1))))
+
+
+def _check_start_count(n):
+    if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1):
+        raise ValueError(f"starts must be an integer >= 1, got {n!r}")
+    return int(n)
+
+
+def _perturbations(problem, base, tries, *, seed, spread, target_abscissa, max_pole_magnitude):
+    """The stabilised perturbations of `perturbed_starts`, one at a time (out of at most ``tries``)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(tries):
+        G, ok = stabilising_start(problem, np.asarray(base) * np.exp(spread * rng.normal(size=base.shape)),
+                                  target_abscissa=target_abscissa, max_stages=30)
+        if ok and max_pole_magnitude is not None:
+            ok = float(jnp.max(jnp.abs(_eigvals(closed_loop(problem, G))))) < max_pole_magnitude
+        if ok:
+            yield jnp.asarray(G)
+
+
+def _stabilise_model(problems, c):
+    """model of sum_i log trace X_c,i, (A_c,i(G) - c I) X + X (.)^T + I = 0: finite iff every alpha_i < c (mu unused)."""
+
+    def one(problem, G, _mu):
+        factor, ok = _factor_below(problem, G, c)
+        # At an infeasible trial point the derivatives are never used (its value is inf: rejected), and the
+        # eigen-basis result is taken as it is (no Kronecker fallback there).
+        (b, g, H), = derivatives(problem, G, (("log_trace", -c),), factor=factor, skip_fallback=~ok)
+        return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
+
+    return sum_models([functools.partial(one, p) for p in problems])
+
+
+def _stabilise_stage(problems, G, c, inner):
+    options = (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
+               ("mu_factor", 1.0), ("mu_final", 0.0))
+    st = _barrier_newton_host(_stabilise_model, (problems, c), G, jnp.asarray(0.0), options)
+    return st.G
+
+
