@@ -98,8 +98,8 @@ FACE_TARGET = -1e-10
 #: Newton steps of one projection onto the face.
 PROJECTION_STEPS = 6
 
-#: Iteration budget of the phase in `jflex.design_compensator`. Paper problem (2, 2), bound 1000:
-#: the face stationary to 1e-7 after about 3300 iterations (README).
+#: Iteration budget of the phase in `jflex.design_compensator` (the paper problems' faces need a few
+#: thousand steps, docs/compensator.md).
 ACTIVE_SET_MAX_ITERATIONS = 8000
 
 

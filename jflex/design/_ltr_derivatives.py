@@ -56,13 +56,9 @@ Kronecker one otherwise (a `lax.cond`: under vmap both are computed).
 The terms of one loop share the eigenvectors, so their equations are solved in
 one stacked pass (`_eig_solve_stacked`: the primal equations of every term at
 once, then the adjoint ones) and their pair Hessians in one batched
-contraction. Measured (CPU, one thread, paper problem (2, 2), 24 gains, n = 12): J and the
-barrier with their gradients and Hessians in 0.32 ms by the eigen basis against
-2.7 ms by the Kronecker factorisations (before the stacking; with it, on the model's own
-(1, 3) problem, 0.159 ms against 0.211 ms term by term, same session); they agree to 1e-11 relative or to the
-conditioning of the point (a closed-loop pair 3.5e-9 from the margin: the
-barrier's trace then has a relative condition of about 1e-6 for both solvers,
-checked against a 40-digit solve). The tests compare the solvers with
+contraction. The eigen-basis and Kronecker solvers agree to rounding or to the
+conditioning of the point (near the margin the barrier's trace is itself
+ill-conditioned for both). The tests compare the solvers with
 ``jax.hessian`` through `solve_lyapunov` ("eig" and "kron" directly, "auto" through the
 optimiser's model), and the switch of "auto" to the Kronecker path.
 """

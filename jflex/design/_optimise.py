@@ -355,7 +355,7 @@ def design_compensator(
             stability; the reported ``cost`` is still the unshifted J).
         margin: the stability margin 0.01 (fast time scale), or the shift delta.
         max_pole_magnitude: optional bound on every closed-loop |lambda| (a
-            bandwidth limit, see the README: without it the canonical problem
+            bandwidth limit, see docs/compensator.md: without it the canonical problem
             can have no minimiser, its infimum reached as a compensator pole
             runs to -inf).
         tol: KKT tolerance (relative, 1e-6).
