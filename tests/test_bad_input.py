@@ -148,3 +148,23 @@ def test_paper_mu_refuses_a_non_finite_mu_at_once():
         jflex.ArmParams.paper_mu(mu=float("inf"))
     with pytest.raises(ValueError, match="mu must be positive"):
         jflex.ArmParams.paper_mu(mu=0.0)
+
+
+DESIGN_CASES = [
+    ("bound zero", dict(max_pole_magnitude=0.0), "max_pole_magnitude must be positive"),
+    ("bound inf", dict(max_pole_magnitude=float("inf")), "max_pole_magnitude must be finite"),
+    ("margin negative", dict(margin=-0.01), "margin must be >= 0"),
+    ("tol negative", dict(tol=-1.0), "tol must be positive"),
+    ("tol NaN", dict(tol=float("nan")), "tol must be finite"),
+    ("unknown option", dict(bogus=1), "unknown options for barrier-newton"),
+    ("unknown Moerder-Calise option", dict(method="moerder-calise", bogus=3), "unknown options for moerder-calise"),
+    ("starts zero", dict(starts=0), "starts must be an integer >= 1"),
+]
+
+
+@pytest.mark.parametrize("kwargs, fragment", [c[1:] for c in DESIGN_CASES], ids=[c[0] for c in DESIGN_CASES])
+def test_design_compensator_refuses_bad_options_before_running(kwargs, fragment):
+    plant = jflex.paper_fast_subsystem()
+    problem = jflex.design.paper_ltr_problem(plant, (2, 2))
+    with pytest.raises(ValueError, match=fragment):
+        jflex.design_compensator(problem, **kwargs)

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
+from ..validation import check_option
 from ._constraints import DEFECTIVE_CONDITION, SpectralConstraints
 from ._ltr import (
     LTRProblem,
@@ -228,13 +229,17 @@ _OPTAX_OPTIONS = ("mu0", "mu_factor", "mu_final", "steps_per_stage", "learning_r
 POLISH_OPTIONS = dict(mu0=1e-8, max_inner=300, max_iterations=900)
 
 
+#: The options Moerder-Calise takes through `design_compensator` (the others are its fields' defaults).
+_MOERDER_CALISE_OPTIONS = ("max_iterations",)
+
+
 def _check_options(method, options):
-    known = tuple(BARRIER_DEFAULTS) if method == "barrier-newton" else _OPTAX_OPTIONS if method in (
-        "lbfgs", "adam") else None
+    known = {"barrier-newton": tuple(BARRIER_DEFAULTS), "lbfgs": _OPTAX_OPTIONS, "adam": _OPTAX_OPTIONS,
+             "moerder-calise": _MOERDER_CALISE_OPTIONS}.get(method)
     if known is not None:
         unknown = set(options) - set(known)
         if unknown:
-            raise ValueError(f"unknown options for {method}: {sorted(unknown)}")
+            raise ValueError(f"unknown options for {method}: {sorted(unknown)} (known: {sorted(known)})")
 
 
 def preset(
@@ -433,8 +438,10 @@ def design_compensator(
         with a cost that an independent solve confirms.
     """
     t0 = time.perf_counter()
-    if not margin >= 0:
-        raise ValueError(f"margin must be >= 0, got {margin}")
+    margin = check_option("margin", margin, lower=0.0)
+    tol = check_option("tol", tol, lower=0.0, strict_lower=True)
+    if max_pole_magnitude is not None:
+        max_pole_magnitude = check_option("max_pole_magnitude", max_pole_magnitude, lower=0.0, strict_lower=True)
     if isinstance(solver, str) or solver is None:
         if solver is not None and method is not None and solver != method:
             raise ValueError(f"two methods given: {solver!r} and method={method!r}")
