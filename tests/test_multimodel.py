@@ -26,7 +26,7 @@ def start():
 
 @pytest.fixture(scope="session")
 def schedule(paper_mu_model, start):
-    return gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS)
+    return gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="map")
 
 
 @pytest.fixture(scope="session")
@@ -61,6 +61,33 @@ def test_non_converged_elements_are_flagged(schedule):
     assert schedule.iterations[2] == 0 and schedule.iterations[0] == ITERATIONS
     # Feasible elements keep the margin (every accepted step is feasible).
     assert np.all(schedule.spectral_abscissa[:2] < -0.01)
+
+
+def test_map_schedule_gains_stabilise_by_numpy(schedule, paper_mu_model):
+    # mode="map" (the default, named here): at the two feasible grid points each element's G closes the
+    # augmented loop of eq. (20) around the fast subsystem at its q2 with the margin (numpy's eigenvalues
+    # of A~ - B~ G C~, built here from the plant, its redesigned LQR target and H0, P0 of (1, 3)), and the
+    # full-state gain K_full stabilises the plant (numpy).
+    structure = CompensatorStructure((1, 3))
+    H0, P0 = np.asarray(structure.H0()), np.asarray(structure.P0())
+    for i in range(2):
+        plant = jflex.fast_subsystem(paper_mu_model, float(SCHEDULE_Q2[i]))
+        A, B, C = (np.asarray(m) for m in plant)
+        N, P_w = schedule.G[i][:, :4], schedule.G[i][:, 4:]
+        closed = np.block([[A, -B @ H0], [-N @ C, P0 - P_w @ H0]])
+        assert np.linalg.eigvals(closed).real.max() < -0.01
+        assert np.linalg.eigvals(A - B @ schedule.K_full[i]).real.max() < 0
+
+
+@pytest.mark.skipif(jax.default_backend() == "cpu",
+                    reason="mode='vmap' deadlocks on CPU with jaxlib 0.10.2 (README, engineering note); GPU only")
+def test_vmap_schedule_equals_map(schedule, paper_mu_model, start):
+    # mode="vmap" runs the same optimiser per element under jax.vmap: the same gains as mode="map" (to
+    # 1e-8 relative: batched and unbatched LAPACK calls round differently) and the same flags.
+    v = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="vmap")
+    np.testing.assert_allclose(v.G, schedule.G, rtol=1e-8, atol=1e-8 * np.abs(schedule.G).max())
+    np.testing.assert_array_equal(v.warm_start_feasible, schedule.warm_start_feasible)
+    np.testing.assert_array_equal(v.iterations, schedule.iterations)
 
 
 def test_multi_model_costs_and_check(multi, paper_mu_params, start):
