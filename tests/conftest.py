@@ -32,6 +32,53 @@ def start():
     return paper_problem_and_start((2, 2))[1]
 
 
+#: The bandwidth bound and the margin of `jflex reproduce`'s bounded designs (jflex/_design_report.py:
+#: BOUNDED_POLE_MAGNITUDE, CANONICAL): all closed-loop poles within |lambda| <= 1000 rad per unit tau,
+#: spectral abscissa <= -0.01, rho = 1e-6 (the paper's).
+REPRODUCE_BOUND = 1000.0
+REPRODUCE_MARGIN = 0.01
+REPRODUCE_RHO = 1e-6
+
+
+class _DefaultDesigns:
+    """``designs[obs_indices, max_pole_magnitude]``: the default `jflex.design_compensator` call on the
+    paper problem (printed matrices, rho = 1e-6, margin 0.01), computed on first use, once per session.
+
+    The default call (no G0: `stabilising_start` with abscissa -0.05, five starts, the portfolio, the
+    polish, and with a bound the active-set phase) is the call `jflex reproduce` makes (it passes the
+    same start and the same options explicitly). Each design takes 45-120 s on 2 cores: every test
+    that needs one reads it from here.
+    """
+
+    def __init__(self):
+        self._problems, self._designs = {}, {}
+
+    def problem(self, obs_indices):
+        import jflex
+
+        obs_indices = tuple(obs_indices)
+        if obs_indices not in self._problems:
+            s = jflex.paper_fast_subsystem()
+            K = jflex.full_state_design(s).K
+            self._problems[obs_indices] = jflex.ltr_problem(s.A, s.B, s.C, K, obs_indices, REPRODUCE_RHO)
+        return self._problems[obs_indices]
+
+    def __getitem__(self, key):
+        import jflex
+
+        obs_indices, bound = tuple(key[0]), key[1]
+        if (obs_indices, bound) not in self._designs:
+            self._designs[obs_indices, bound] = jflex.design_compensator(
+                self.problem(obs_indices), margin=REPRODUCE_MARGIN, max_pole_magnitude=bound)
+        return self._designs[obs_indices, bound]
+
+
+@pytest.fixture(scope="session")
+def default_designs():
+    """The shared default designs of the paper problem (see `_DefaultDesigns`)."""
+    return _DefaultDesigns()
+
+
 @pytest.fixture(scope="session")
 def stated_params():
     """The case-study arm with the stated data (EI = 1 N m^2)."""
@@ -93,3 +140,49 @@ def count_compiles():
             logger.removeHandler(handler)
 
     return counting
+
+
+# --------------------------------------------------------------------------- the simulations of `jflex reproduce`
+
+
+@pytest.fixture(scope="session")
+def reproduce_fast_design(paper_mu_model):
+    """The "model" fast design of `jflex reproduce`'s simulation section (jflex/_sim_report.py,
+    ``default_designs(quick=False)``): the LQR and the LTR compensator (`jflex.fast_design`'s options,
+    obs_indices (1, 3), rho 1e-2, all poles within 1000; budget 400 / 40) on the model's own fast
+    subsystem at q2 = 0 (the same for both arms in the tau scale)."""
+    import jflex
+
+    return jflex.fast_design(jflex.fast_subsystem(paper_mu_model, 0.0), source="model", max_iterations=400,
+                             max_inner=40)
+
+
+@pytest.fixture(scope="session")
+def paper_mu_controllers(paper_mu_model, reproduce_fast_design):
+    """`jflex.paper_controllers` on the paper_mu arm with `reproduce_fast_design` and the paper's manoeuvre."""
+    import jflex
+
+    return jflex.paper_controllers(paper_mu_model, design=reproduce_fast_design, reference=jflex.ReferenceTrajectory())
+
+
+@pytest.fixture(scope="session")
+def paper_mu_runs(paper_mu_model, paper_mu_controllers):
+    """{name: (result, metrics)}: the paper's manoeuvre, 8 s, default solver (Merson), 1 ms, for the three
+    controllers, with the metrics as `jflex reproduce` computes them (T = 4 s, the rigid tip at q_d(T))."""
+    import jflex
+
+    reference = jflex.ReferenceTrajectory()
+    target = np.asarray(jflex.rigid_tip_position(paper_mu_model, reference.qf))
+    out = {}
+    for name, ctrl in paper_mu_controllers.items():
+        result = jflex.simulate(paper_mu_model, ctrl, t_final=8.0)
+        out[name] = (result, jflex.simulation_metrics(result, manoeuvre_time=float(reference.duration), target=target))
+    return out
+
+
+@pytest.fixture(scope="session")
+def paper_mu_loops(paper_mu_model, paper_mu_controllers):
+    """{name: `jflex.linearised_loop`} at rest at q_d(T), sampled at 1 ms, for the three controllers."""
+    import jflex
+
+    return {name: jflex.linearised_loop(paper_mu_model, ctrl) for name, ctrl in paper_mu_controllers.items()}

@@ -23,7 +23,6 @@ from jflex._optimise import (
     design_compensator,
     kkt_residual,
     moerder_calise,
-    moerder_calise_fixed_point_test,
 )
 
 
@@ -42,16 +41,14 @@ def bounded_design(paper_problem, start):
 
 
 @pytest.fixture(scope="session")
-def bounded_design_13():
-    """The default bounded call for the paper's printed structure (1, 3) (multi-start, polish, active set).
+def bounded_design_13(default_designs):
+    """The default bounded call for the paper's printed structure (1, 3) (multi-start, polish, active set),
+    shared with tests/test_pins_design.py (conftest.py `default_designs`).
 
     Its active-set phase ends on the face of the rightmost pair's cluster constraints: the pair is about
     to coalesce on the margin (README, fixed-order compensator).
     """
-    from test_compensator import paper_problem_and_start
-
-    problem = paper_problem_and_start((1, 3))[0]
-    return problem, design_compensator(problem, max_pole_magnitude=BOUND)
+    return default_designs.problem((1, 3)), default_designs[(1, 3), BOUND]
 
 
 def _scipy_cost(problem, G):
@@ -186,8 +183,9 @@ def test_projection_lands_on_the_face(paper_problem, bounded_design):
 def test_bounded_design_reaches_a_kkt_point(paper_problem, bounded_design):
     # The issue's target: a KKT point to 1e-6 in relative coordinates. `kkt_residual` differentiates J and
     # the constraints by autodiff, independently of the closed forms the face method uses; the point must be
-    # feasible by numpy's eigenvalues, both constraints active with positive multipliers, its J confirmed by
-    # scipy, and it must be a fixed point of the Moerder-Calise iteration with the same constraints.
+    # feasible by numpy's eigenvalues, both constraints active with positive multipliers, and its J confirmed
+    # by scipy. (No Moerder-Calise fixed-point claim here: with both constraints active its safeguarded step
+    # is blocked by construction, so an unchanged J is no evidence of stationarity.)
     d = bounded_design
     assert d.converged, d.message
     assert "active-set phase" in d.message
@@ -200,21 +198,30 @@ def test_bounded_design_reaches_a_kkt_point(paper_problem, bounded_design):
     assert -MARGIN - 1e-9 <= ev.real.max() <= -MARGIN * (1 - 1e-9)
     assert BOUND * (1 - 1e-9) <= np.abs(ev).max() <= BOUND * (1 + 1e-9)
     assert abs(_scipy_cost(paper_problem, d.G) - d.cost) <= 1e-8 * d.cost
-    assert moerder_calise_fixed_point_test(paper_problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND) < 1e-6
 
 
-def test_bounded_kkt_point_is_a_local_minimum_on_the_face(paper_problem, bounded_design):
-    # Second-order check, independent of the Hessians: feasible points near the end point (random relative
-    # perturbations of 1e-4 and 1e-3, projected back onto the face) have a J (scipy) no lower than its J.
-    G = np.asarray(bounded_design.G)
-    J = _scipy_cost(paper_problem, G)
+@pytest.mark.parametrize("obs, active", [((2, 2), BOTH), ((1, 3), PAIR_CONSTRAINTS + ("pole_magnitude",))],
+                         ids=["22", "13"])
+def test_bounded_kkt_point_is_a_local_minimum_on_the_face(default_designs, obs, active):
+    # Second-order check, independent of the Hessians, at the default bounded designs (`jflex reproduce`'s,
+    # shared with tests/test_pins_design.py) of both structures: feasible points near the end point (random
+    # relative perturbations of 1e-4 and 1e-3, projected back onto the face of its active constraints: the
+    # margin and the bound for (2, 2), the rightmost pair's cluster constraints and the bound for (1, 3))
+    # have a J (scipy) no lower than its J. The projected points must be feasible by numpy's eigenvalues
+    # (abscissa <= -0.01, every |lambda| <= 1000, to 1e-9 relative: the face lies 1e-10 inside). Measured
+    # increases of J: 8e-3 to 36 (relative) for (2, 2), 1.6e-5 to 8e-3 for (1, 3).
+    problem, d = default_designs.problem(obs), default_designs[obs, BOUND]
+    G = np.asarray(d.G)
+    J = _scipy_cost(problem, G)
     rng = np.random.default_rng(1)
     for scale in (1e-4, 1e-3):
         for _ in range(4):
-            P, err = project_onto_face(paper_problem, G * (1 + scale * rng.standard_normal(G.shape)), MARGIN, BOUND,
-                                       BOTH)
+            P, err = project_onto_face(problem, G * (1 + scale * rng.standard_normal(G.shape)), MARGIN, BOUND,
+                                       active)
             assert float(err) < 1e-9
-            assert _scipy_cost(paper_problem, P) >= J * (1 - 1e-12)
+            ev = np.linalg.eigvals(np.asarray(closed_loop(problem, P)))
+            assert ev.real.max() <= -MARGIN * (1 - 1e-9) and np.abs(ev).max() <= BOUND * (1 + 1e-9)
+            assert _scipy_cost(problem, P) >= J * (1 - 1e-12)
 
 
 def test_face_newton_stops_at_once_at_its_own_end_point(paper_problem, bounded_design):
@@ -265,7 +272,8 @@ def test_bounded_design_13_reaches_a_kkt_point_on_the_pair_face(bounded_design_1
     # The printed structure (1, 3) with the bound: the margin's eigenvalue pair is about to coalesce at the
     # end (the single-eigenvalue face stalls there); the phase's last round holds the pair's cluster
     # constraints and the bound, with non-negative multipliers. The same independent checks as for (2, 2):
-    # kkt_residual (autodiff) <= 1e-6, feasibility by numpy, J by scipy, a Moerder-Calise fixed point.
+    # kkt_residual (autodiff) <= 1e-6, feasibility by numpy, J by scipy (no Moerder-Calise fixed-point
+    # claim: on the active constraints its step is blocked by construction).
     problem, d = bounded_design_13
     assert d.converged, d.message
     last = d.history["active_set"]["rounds"][-1]
@@ -275,4 +283,3 @@ def test_bounded_design_13_reaches_a_kkt_point_on_the_pair_face(bounded_design_1
     ev = np.linalg.eigvals(np.asarray(closed_loop(problem, d.G)))
     assert ev.real.max() <= -MARGIN * (1 - 1e-9) and np.abs(ev).max() <= BOUND * (1 + 1e-9)
     assert abs(_scipy_cost(problem, d.G) - d.cost) <= 1e-8 * d.cost
-    assert moerder_calise_fixed_point_test(problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND) < 1e-6

@@ -1,0 +1,182 @@
+"""Pins of the headline compensator designs (README, "Fixed-order compensator"; `jflex reproduce`).
+
+The designs are those of the default `jflex.design_compensator` call on the paper problem (printed
+H'22s, H'21s, rho = 1e-6, margin 0.01), with and without the bandwidth bound max |lambda| <= 1000
+(conftest.py `default_designs`: the call `jflex reproduce` makes, computed once per session).
+
+Every number is recomputed here from the returned N and P_w alone, with the paper's equations
+built from scratch: the plant of eq. (14b, 16b) from the printed matrices, K* of eq. (15) by
+scipy's Riccati solver, the compensator of eq. (17-19), the closed loop of eq. (20, 23) and the
+cost of eq. (21, 22a, 26, 27) by scipy's Bartels-Stewart Lyapunov solver, in its dual form
+J = trace(S X0~) (jflex computes trace((Q + C~^T G^T R G C~) L)); feasibility by numpy's
+eigenvalues of that closed loop.
+"""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+import jflex
+
+MARGIN = 0.01
+BOUND = 1000.0
+RHO = 1e-6
+#: The paper's LQR weights (Section 4): Q = diag(0, 0, 0, 0, 0.015, 0, 0.005, 0.0005), R = I.
+LQR_Q = np.diag([0.0, 0.0, 0.0, 0.0, 0.015, 0.0, 0.005, 0.0005])
+LQR_R = np.eye(2)
+
+#: J of today's default bounded designs (README table 18.111 and 18.193; to five digits from the
+#: default call, measured 18.1112043 and 18.1928535).
+BOUNDED_J = {(2, 2): 18.1112, (1, 3): 18.1929}
+#: J of `jflex reproduce`'s margin-only designs (README table). The margin-only problem has no
+#: minimiser in the valleys found (README): the end point depends on rounding (the default call in a
+#: fresh process measured 14.3513 and 15.2756), so the pin is an upper bound, today's value + 1 %.
+MARGIN_ONLY_J = {(2, 2): 14.41, (1, 3): 15.25}
+
+STRUCTURES = [(2, 2), (1, 3)]
+IDS = ["22", "13"]
+
+
+def paper_plant():
+    """(A, B, C) of eq. (14b, 16b) from the printed H'22s, H'21s: A = [[0, I], [-H'22s, 0]], B = [[0], [H'21s]],
+    C = [I 0]."""
+    H22, H21 = np.asarray(jflex.paper.H22P), np.asarray(jflex.paper.H21P)
+    r, m = H21.shape
+    A = np.block([[np.zeros((r, r)), np.eye(r)], [-H22, np.zeros((r, r))]])
+    B = np.vstack([np.zeros((r, m)), H21])
+    C = np.hstack([np.eye(r), np.zeros((r, r))])
+    return A, B, C
+
+
+def full_state_gain(A, B):
+    """K* = R^-1 B^T P of eq. (15), P from scipy's CARE with the paper's weights."""
+    P = scipy.linalg.solve_continuous_are(A, B, LQR_Q, LQR_R)
+    return np.linalg.solve(LQR_R, B.T @ P)
+
+
+def structure_matrices(obs_indices):
+    """H0 and P0 of eq. (18, 19): H0 picks the last state of each block, P0 shifts down within each block."""
+    p = sum(obs_indices)
+    H0, P0 = np.zeros((len(obs_indices), p)), np.zeros((p, p))
+    start = 0
+    for i, li in enumerate(obs_indices):
+        H0[i, start + li - 1] = 1.0
+        for j in range(1, li):
+            P0[start + j, start + j - 1] = 1.0
+        start += li
+    return H0, P0
+
+
+def independent_loop(obs_indices, N, P_w):
+    """The closed loop of eq. (17, 20, 23) and its LTR cost J (eq. 21-27), by scipy, from N and P_w alone.
+
+    Plant x' = A x + B u_t, y = C x; compensator w' = P0 w + u_p, u_p = P_w u_t - N y, u_t = -H0 w. The cost
+    weighs y1 = K* x - H0 w (eq. 24, 26) and rho |u_p|^2, with u_p = -(N C x + P_w H0 w), and the initial
+    covariance X0~ = diag(B B^T, 0) (eq. 27): J = trace(S X0~), A_cl^T S + S A_cl + Q~ = 0.
+
+    Returns:
+        (A_cl, J, relative residual of the Lyapunov equation).
+    """
+    A, B, C = paper_plant()
+    K = full_state_gain(A, B)
+    H0, P0 = structure_matrices(obs_indices)
+    N, P_w = np.asarray(N), np.asarray(P_w)
+    A_cl = np.block([[A, -B @ H0], [-N @ C, P0 - P_w @ H0]])
+    y1 = np.hstack([K, -H0])
+    u_p = np.hstack([N @ C, P_w @ H0])
+    Qt = y1.T @ y1 + RHO * u_p.T @ u_p
+    S = scipy.linalg.solve_continuous_lyapunov(A_cl.T, -Qt)
+    X0 = scipy.linalg.block_diag(B @ B.T, np.zeros((sum(obs_indices),) * 2))
+    residual = np.linalg.norm(A_cl.T @ S + S @ A_cl + Qt) / np.linalg.norm(Qt)
+    return A_cl, float(np.trace(S @ X0)), float(residual)
+
+
+def test_independent_full_state_gain_is_the_problems():
+    # The K* of the LTR target built here (scipy CARE) equals the one jflex puts in the problem, to 1e-9
+    # relative: the scipy recomputations below weigh the same y1 = K* x - H0 w as the design did.
+    A, B, _ = paper_plant()
+    K = full_state_gain(A, B)
+    K_jflex = np.asarray(jflex.full_state_design(jflex.paper_fast_subsystem()).K)
+    np.testing.assert_allclose(K_jflex, K, rtol=1e-9, atol=1e-9 * np.abs(K).max())
+
+
+@pytest.mark.parametrize("obs", STRUCTURES, ids=IDS)
+def test_default_bounded_design_J(default_designs, obs):
+    """J of the default bounded design: 18.1112 for (2, 2), 18.1929 for (1, 3), within 1e-4 relative.
+
+    J by scipy from the returned gains (module docstring); the design's own reported cost must agree
+    with it to 1e-8 (the NOTES.md trap: a cost that an independent solve does not confirm).
+    """
+    d = default_designs[obs, BOUND]
+    _, J, residual = independent_loop(obs, d.N, d.P_w)
+    assert residual < 1e-10, residual
+    assert abs(J - BOUNDED_J[obs]) <= 1e-4 * BOUNDED_J[obs], J
+    assert abs(d.cost - J) <= 1e-8 * J, (d.cost, J)
+
+
+@pytest.mark.parametrize("obs", STRUCTURES, ids=IDS)
+def test_default_bounded_design_is_a_feasible_kkt_point(default_designs, obs):
+    """The default bounded design is converged: KKT residual <= 1e-6 (the issue's tolerance; measured
+    1.1e-7 for (2, 2) and 6.7e-8 for (1, 3)), feasible by numpy's eigenvalues of the independently built
+    closed loop (spectral abscissa <= -0.01, every |lambda| <= 1000, to 1e-9 relative: the design sits
+    1e-10 inside), and both constraints active there (within 1e-6 relative: the README's minimiser on the
+    margin and on the bound, with J above the margin-only end points)."""
+    d = default_designs[obs, BOUND]
+    assert d.converged, d.message
+    kkt = jflex.kkt_residual(default_designs.problem(obs), d.G, margin=MARGIN, max_pole_magnitude=BOUND)
+    assert kkt["kkt"] <= 1e-6, kkt
+    A_cl, _, _ = independent_loop(obs, d.N, d.P_w)
+    ev = np.linalg.eigvals(A_cl)
+    alpha, radius = ev.real.max(), np.abs(ev).max()
+    assert alpha <= -MARGIN * (1 - 1e-9), alpha
+    assert radius <= BOUND * (1 + 1e-9), radius
+    assert alpha >= -MARGIN * (1 + 1e-6) and radius >= BOUND * (1 - 1e-6), (alpha, radius)
+
+
+def test_default_bounded_design_22_has_no_lower_feasible_neighbour(default_designs):
+    """First-order optimality without any derivative, (2, 2): of 400 random relative perturbations
+    G o (1 + h E) (h = 1e-7 to 1e-4), those that are feasible by numpy's eigenvalues (abscissa <= -0.01,
+    |lambda| <= 1000) have a J (scipy) no lower than the design's, to 1e-12 relative. At a KKT point with
+    non-negative multipliers every feasible direction raises J to first order; a point with a descent
+    direction left (a negative multiplier, a non-stationary point) fails at the small h. Some
+    perturbations must be feasible (both outcomes sampled).
+
+    Not for (1, 3): there the margin holds a double eigenvalue (the pair has coalesced at -0.01), which a
+    random perturbation splits to the wrong side almost always (1 of these 400 points was feasible), so
+    the check has no sample; test_active_set.py projects the perturbations back onto the face of the
+    pair's cluster constraints and the bound instead, for both structures."""
+    obs = (2, 2)
+    d = default_designs[obs, BOUND]
+    G = np.asarray(d.G)
+    N0 = G.shape[1] - len(obs)
+    _, J, _ = independent_loop(obs, G[:, :N0], G[:, N0:])
+    rng = np.random.default_rng(11)
+    feasible = 0
+    for h in (1e-7, 1e-6, 1e-5, 1e-4):
+        for _ in range(100):
+            Gp = G * (1 + h * rng.standard_normal(G.shape))
+            A_cl, Jp, _ = independent_loop(obs, Gp[:, :N0], Gp[:, N0:])
+            ev = np.linalg.eigvals(A_cl)
+            if ev.real.max() <= -MARGIN and np.abs(ev).max() <= BOUND:
+                feasible += 1
+                assert Jp >= J * (1 - 1e-12), (h, Jp, J)
+    assert 10 <= feasible <= 390, feasible
+
+
+@pytest.mark.parametrize("obs", STRUCTURES, ids=IDS)
+def test_default_margin_only_design(default_designs, obs):
+    """The margin-only default (no pole bound): J at most today's + 1 % (14.41 -> 14.55 for (2, 2), 15.25 ->
+    15.40 for (1, 3)), by scipy; feasible by numpy (abscissa <= -0.01); and not converged, saying why: the
+    problem has no minimiser in the valley found (README), so a refactor that reports convergence here is
+    wrong. The message names the KKT residual above the 1e-6 tolerance, which must be the residual
+    `jflex.kkt_residual` gives (measured 6.3e-3 and 3.1e-2)."""
+    d = default_designs[obs, None]
+    A_cl, J, residual = independent_loop(obs, d.N, d.P_w)
+    assert residual < 1e-10, residual
+    assert J <= 1.01 * MARGIN_ONLY_J[obs], J
+    assert abs(d.cost - J) <= 1e-8 * J, (d.cost, J)
+    assert np.linalg.eigvals(A_cl).real.max() <= -MARGIN * (1 - 1e-9)
+    assert d.converged is False
+    kkt = jflex.kkt_residual(default_designs.problem(obs), d.G, margin=MARGIN)["kkt"]
+    assert kkt > 1e-6
+    assert "NOT converged" in d.message and f"relative KKT residual {kkt:.2e}" in d.message, d.message
