@@ -12,8 +12,9 @@ energy), the linearised loop against an independently assembled matrix, one-step
 prediction of the sampled-data loop, gradients against finite differences, vmap
 against single runs.
 
-The three 8 s runs on the paper_mu arm are shared module fixtures; the short
-runs share one compiled simulation.
+The three 8 s runs on the paper_mu arm are the session's (conftest.py
+`paper_mu_runs`, with `jflex reproduce`'s controllers); the short runs share one
+compiled simulation.
 """
 
 import jax
@@ -22,69 +23,48 @@ import numpy as np
 import pytest
 
 import jflex
-from jflex._control import FastDesign, SlowControl, paper_controllers
-from jflex._lqr_design import full_state_design
-from jflex._simulate import linearised_loop, simulate, simulation_metrics
+from jflex._control import SlowControl
+from jflex._simulate import linearised_loop, simulate
 from jflex._trajectory import ReferenceTrajectory
 
-# The fixed-order compensator the simulations use (`jflex._control.SIMULATION_COMPENSATOR`:
-# obs_indices (1, 3), rho = 1e-2, margin 0.01, every pole within |lambda| <= 1000 in tau)
-# as `jflex.design_compensator` returned it (iteration budget 400 / 40) for the model's
-# fast subsystem at q2 = 0 (the same for both arms in the tau scale). It is an *input* of
-# these tests, stored because the design takes minutes; `test_stored_compensator_still_fits`
-# checks that it still stabilises the current model's fast subsystem with the margin.
-_N = np.array([
-    [8.647136126849604, -1.0698704255056974, 8.018848570372255, -2.0050996714127582],
-    [0.9887851621529494, -0.060444264329269894, 0.964397358115694, -0.26730820887906614],
-    [0.28782154977302804, 0.19566291351947854, 0.49973865482755336, -0.2952594529759927],
-    [552.5524483346812, -15.37492903768884, 554.2664319843248, -159.25788159687949],
-])
-_P_W = np.array([
-    [479.8630186274821, 6.489007385585863],
-    [58.96665198123822, 0.9218690438171664],
-    [52.689826618530105, 1.8607010967898645],
-    [34226.49880521699, 570.3622338937488],
-])
+# The controllers are those of `jflex reproduce` (conftest.py: `reproduce_fast_design`, the "model" fast
+# design of the simulation section, with the compensator of `jflex._control.SIMULATION_COMPENSATOR`:
+# obs_indices (1, 3), rho = 1e-2, margin 0.01, every pole within |lambda| <= 1000 in tau), and the three
+# 8 s runs and their linearised loops are the session's shared ones (tests/test_pins_simulation.py pins
+# their numbers).
 
 
 @pytest.fixture(scope="module")
-def design(paper_mu_model):
-    system = jflex.fast_subsystem(paper_mu_model, 0.0)
-    K = full_state_design(system).K
-    structure = jflex.CompensatorStructure((1, 3))
-    H0, P0 = np.asarray(structure.H0()), np.asarray(structure.P0())
-    return FastDesign(K_f=K, H0=jnp.asarray(H0), P0=jnp.asarray(P0), N=jnp.asarray(_N), P_w=jnp.asarray(_P_W),
-                      source="model (stored)")
+def design(reproduce_fast_design):
+    return reproduce_fast_design
 
 
 @pytest.fixture(scope="module")
-def controllers(paper_mu_model, design):
-    return paper_controllers(paper_mu_model, design=design)
+def controllers(paper_mu_controllers):
+    return paper_mu_controllers
 
 
 @pytest.fixture(scope="module")
-def runs(paper_mu_model, controllers):
+def runs(paper_mu_runs):
     """The paper's manoeuvre, 8 s, default solver, for the three controllers."""
-    out = {}
-    for name, ctrl in controllers.items():
-        result = simulate(paper_mu_model, ctrl, t_final=8.0)
-        out[name] = (result, simulation_metrics(result))
-    return out
+    return paper_mu_runs
 
 
 @pytest.fixture(scope="module")
-def loops(paper_mu_model, controllers):
-    return {name: linearised_loop(paper_mu_model, ctrl) for name, ctrl in controllers.items()}
+def loops(paper_mu_loops):
+    return paper_mu_loops
 
 
-def test_stored_compensator_still_fits(paper_mu_model, design):
-    """The stored compensator closes a stable fast loop (eq. 17 on eq. 14) with the design's
-    margin: spectral abscissa <= -0.01 (tau scale)."""
+def test_simulation_compensator_fits(paper_mu_model, design):
+    """The compensator closes a stable fast loop (eq. 17 on eq. 14) with the design's margin and bound:
+    spectral abscissa <= -0.01 and every |lambda| <= 1000 (tau scale), by numpy."""
     s = jflex.fast_subsystem(paper_mu_model, 0.0)
     A, B, C = (np.asarray(m) for m in s)
     H0, P0, N, P_w = (np.asarray(m) for m in (design.H0, design.P0, design.N, design.P_w))
     closed = np.block([[A, -B @ H0], [-N @ C, P0 - P_w @ H0]])
-    assert np.max(np.linalg.eigvals(closed).real) <= -0.01 * (1 - 1e-6)
+    ev = np.linalg.eigvals(closed)
+    assert np.max(ev.real) <= -0.01 * (1 - 1e-6)
+    assert np.max(np.abs(ev)) <= 1000.0 * (1 + 1e-6)
 
 
 # --------------------------------------------------------------------------- the paper's claims
@@ -252,16 +232,18 @@ def test_gradient_matches_finite_differences(paper_mu_params, perturbation):
     assert abs(float(grad[1]) - float(fd_ei)) <= 1e-4 * max(abs(float(fd_ei)), 1e-3 * abs(float(fd_kd))), (grad[1], fd_ei)
 
 
-def test_alternative_solvers_agree(paper_mu_model, rest_controller, perturbation):
-    """Tsit5 gives the same 20 ms run as Merson to 1e-7 relative (Kvaerno5 is offered too; its
-    compilation is too slow for the suite)."""
+@pytest.mark.parametrize("solver", ["tsit5", "dopri5", "kvaerno5"])
+def test_alternative_solvers_agree(paper_mu_model, rest_controller, perturbation, solver):
+    """Every solver `jflex.simulate` offers gives the same 20 ms run as Merson to 1e-8 of the largest
+    angle: the runs integrate the same vector field to rtol 1e-9 / atol 1e-11 (each solver's local error
+    estimate), so they differ by a few of those tolerances (measured max |theta - theta_merson| / max
+    |theta|: tsit5 5.8e-9, dopri5 5.7e-9, kvaerno5 (implicit) 5.5e-9; twice that fails)."""
     theta0, theta_dot0 = perturbation
     ref = simulate(paper_mu_model, rest_controller, theta0=theta0, theta_dot0=theta_dot0, **_SHORT)
     scale = np.max(np.abs(np.asarray(ref.theta)))
-    for solver in ("tsit5",):
-        other = simulate(paper_mu_model, rest_controller, theta0=theta0, theta_dot0=theta_dot0, solver=solver, **_SHORT)
-        assert bool(other.success)
-        np.testing.assert_allclose(other.theta, ref.theta, atol=1e-7 * scale)
+    other = simulate(paper_mu_model, rest_controller, theta0=theta0, theta_dot0=theta_dot0, solver=solver, **_SHORT)
+    assert bool(other.success)
+    np.testing.assert_allclose(other.theta, ref.theta, rtol=0, atol=1e-8 * scale)
 
 
 def test_bad_input(paper_mu_model, rest_controller):
