@@ -143,7 +143,7 @@ def paper_fast_design_section(system=None, quick: bool = False, *, bounded: bool
             # The default call's multi-start and polish, from the start computed above.
             design = design_compensator(problem, None, G0, margin=CANONICAL["margin"], max_pole_magnitude=bound,
                                         rho_continuation="portfolio", starts=1 if quick else DEFAULT_STARTS,
-                                        polish=not quick, **budget)
+                                        polish=not quick, active_set=False if quick else None, **budget)
             entry = compensator_entry(system, design, structure, mc=mc)
             if np.isfinite(design.cost):
                 entry["moerder_calise_fixed_point_change"] = moerder_calise_fixed_point_test(
