@@ -1,6 +1,6 @@
 """Smoke test of ``jflex reproduce --quick``: every report.json key and every figure the command writes.
 
-One run per session (the `quick_reproduce` fixture), in process through `jflex.report.main`. The expected
+One run per session (the `quick_reproduce` fixture), in a subprocess through `python -m jflex`. The expected
 keys and files are those the full command writes (jflex/report/: _cli.py, _model_report.py,
 _design_report.py, _sim_report.py); --quick leaves out, by design, the faster manoeuvre on the paper_mu arm (its
 ``fast_manoeuvre`` entry and two figures) and the paper-design runs on the stated arm
@@ -9,6 +9,8 @@ _design_report.py, _sim_report.py); --quick leaves out, by design, the faster ma
 
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -60,9 +62,14 @@ FULL_ONLY_FIGURES = {"fig_tip_y_elastic_fast_manoeuvre.png", "fig_tip_y_fast_man
 
 @pytest.fixture(scope="session")
 def quick_reproduce(tmp_path_factory):
-    """``jflex reproduce --quick --no-progress --out DIR``, once per session: (DIR, report.json)."""
+    """``jflex reproduce --quick --no-progress --out DIR``, once per session: (DIR, report.json).
+
+    In a subprocess (``python -m jflex``, the command as a user runs it), so that the whole reproduction's
+    compiled programs do not stay in the test process."""
     out = tmp_path_factory.mktemp("reproduce_quick")
-    assert jflex.report.main(["reproduce", "--quick", "--no-progress", "--out", str(out)]) == 0
+    done = subprocess.run([sys.executable, "-m", "jflex", "reproduce", "--quick", "--no-progress", "--out", str(out)],
+                          capture_output=True, text=True, timeout=1800)
+    assert done.returncode == 0, done.stderr[-3000:]
     with open(out / "report.json") as f:
         return out, json.load(f)
 
