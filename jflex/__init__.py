@@ -15,6 +15,7 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import batch as batch  # noqa: E402
+from . import compleib as compleib  # noqa: E402
 from . import control as control  # noqa: E402
 from . import design as design  # noqa: E402
 from . import linalg as linalg  # noqa: E402
@@ -45,6 +46,10 @@ from .control import fast_gain as fast_gain  # noqa: E402
 from .control import paper_controllers as paper_controllers  # noqa: E402
 from .control import reference_trajectory as reference_trajectory  # noqa: E402
 from .design import CompensatorDesign as CompensatorDesign  # noqa: E402
+from .design import ControllerStructure as ControllerStructure  # noqa: E402
+from .design import H2Design as H2Design  # noqa: E402
+from .design import Plant as Plant  # noqa: E402
+from .design import h2_design as h2_design  # noqa: E402
 from .design import CompensatorStructure as CompensatorStructure  # noqa: E402
 from .design import FullStateDesign as FullStateDesign  # noqa: E402
 from .design import LTRProblem as LTRProblem  # noqa: E402

@@ -111,3 +111,15 @@ from ._robustness import loop_state_space as loop_state_space
 from ._robustness import margins_from_sigma as margins_from_sigma
 from ._robustness import min_sigma_over_frequency as min_sigma_over_frequency
 from ._robustness import return_difference_sigma as return_difference_sigma
+from ._h2 import ControllerStructure as ControllerStructure
+from ._h2 import H2Design as H2Design
+from ._h2 import H2Problem as H2Problem
+from ._h2 import h2_cost as h2_cost
+from ._h2 import h2_derivatives as h2_derivatives
+from ._h2 import h2_design as h2_design
+from ._h2 import h2_moerder_calise_gain as h2_moerder_calise_gain
+from ._h2 import h2_problem as h2_problem
+from ._h2 import h2_problem_from_ltr as h2_problem_from_ltr
+from ._optimise import kkt_from_gradients as kkt_from_gradients
+from ._plant import Plant as Plant
+from ._plant import plant_from_arrays as plant_from_arrays

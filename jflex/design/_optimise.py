@@ -134,22 +134,42 @@ def kkt_residual(
     """
     G = _check_gain(problem, G)
     J, g = jax.value_and_grad(lambda G: ltr_cost(problem, G, shift=shift, check=False))(G)
-    J = float(J)
-    s = jnp.abs(G).ravel()
-    gx = np.asarray(g).ravel() * np.asarray(s)
     fns = _active_constraints(problem, G, margin, max_pole_magnitude, active_tol) if shift == 0.0 else []
-    names = [name for name, _, _ in fns]
+    active = [(name, np.asarray(jax.grad(fn)(G)).ravel(), value) for name, fn, value in fns]
+    return kkt_from_gradients(np.asarray(G).ravel(), np.asarray(g).ravel(), float(J), active)
+
+
+def kkt_from_gradients(x, grad, J: float, active) -> dict:
+    """The relative KKT residual of `kkt_residual` from the gradients, in any coordinates x.
+
+        kkt = min_{nu >= 0} max(|x o (grad J + sum_i nu_i grad c_i)| / J, sum_i nu_i |c_i| / J)
+
+    (the minimum searched as `kkt_residual` says).
+
+    Arguments:
+        x: the point (flat).
+        grad: grad J at x (flat).
+        J: the cost (> 0).
+        active: (name, grad c_i (flat), c_i) of the constraints that may carry a multiplier.
+
+    Returns:
+        dict with ``kkt``, ``stationarity`` (|x o grad J| / J), ``complementarity``, ``multipliers``
+        {name: nu} and ``active`` (the names).
+    """
+    s = np.abs(np.asarray(x, dtype=float).ravel())
+    gx = np.asarray(grad, dtype=float).ravel() * s
+    names = [name for name, _, _ in active]
     stationarity = float(np.linalg.norm(gx) / J)
-    best = dict(kkt=stationarity, complementarity=0.0, nu=np.zeros(len(fns)))
-    if fns:
-        Acols = np.stack([np.asarray(jax.grad(fn)(G)).ravel() * np.asarray(s) for _, fn, _ in fns], axis=1)
-        values = np.array([abs(c) for _, _, c in fns])
-        # Non-negative least squares for at most two multipliers: try all supports.
-        for mask in range(1, 2 ** len(fns)):
-            idx = [i for i in range(len(fns)) if mask >> i & 1]
+    best = dict(kkt=stationarity, complementarity=0.0, nu=np.zeros(len(active)))
+    if active:
+        Acols = np.stack([np.asarray(gc, dtype=float).ravel() * s for _, gc, _ in active], axis=1)
+        values = np.array([abs(c) for _, _, c in active])
+        # Non-negative least squares for a few multipliers: try all supports.
+        for mask in range(1, 2 ** len(active)):
+            idx = [i for i in range(len(active)) if mask >> i & 1]
             nu_sub = np.linalg.lstsq(Acols[:, idx], -gx, rcond=None)[0]
             if np.all(nu_sub >= 0):
-                nu_ls = np.zeros(len(fns))
+                nu_ls = np.zeros(len(active))
                 nu_ls[idx] = nu_sub
                 # max(stationarity, complementarity) is convex along t nu_ls, t in [0, 1]: a fine grid.
                 t = np.linspace(0.0, 1.0, 1001)[1:]

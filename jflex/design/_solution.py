@@ -22,6 +22,7 @@ class RESULTS(eqx.Enumeration):
     not_stationary = "NOT converged: the relative KKT residual is above the tolerance"
     infeasible = "infeasible: the end point violates the spectral constraints"
     untrustworthy_cost = "cost not trustworthy: the independent Lyapunov solves of J disagree"
+    no_stabilising_start = "no stabilising controller found: no start could be brought inside the margin"
 
 
 #: Why one solver run stopped (``stats["runs"][i]["result"]``, `jflex.design.iterative_solve`).

@@ -1,0 +1,644 @@
+"""Fixed-order H2 output feedback for any plant in LFT form (`jflex.design.Plant`).
+
+A controller of order k,
+
+    dx_K/dt = A_K x_K + B_K y,    u = C_K x_K + D_K y,
+
+closes the loop around the plant; with the augmented state (x, x_K) it is the static output feedback
+(u, dx_K/dt) = K (y, x_K), K = [[D_K, C_K], [B_K, A_K]], of the augmented plant
+
+    A~ = [[A, 0], [0, 0]],  B~ = [[B2, 0], [0, I]],  C~ = [[C2, 0], [0, I]],
+    B1~ = [B1; 0],  C1~ = [C1, 0],  D12~ = [D12, 0],  D21~ = [D21; 0].
+
+In the sign convention of the paper's compensator problem (`jflex.design.LTRProblem`), G = -K, the
+closed loop is A_c = A~ - B~ G C~, its disturbance input N = B1~ - B~ G D21~, its performance output
+M = C1~ - D12~ G C~ and its feedthrough D_c = D11 + D12 D_K D21. The squared H2 norm of w -> z is
+
+    J(G) = trace(M^T M L),   A_c L + L A_c^T + N N^T = 0,
+
+finite iff A_c is stable and D_c = 0, with the gradient
+
+    dJ/dG = -2 (D12~^T M L C~^T + B~^T S L C~^T + B~^T S N D21~^T),   A_c^T S + S A_c + M^T M = 0,
+
+and the Hessian from the tangent solves of both Lyapunov equations (`h2_derivatives`). The paper's LTR
+cost is this problem with B1~ = [B; 0], D21~ = 0, C1~ = [K*, -H0; 0] and D12~ = [0; sqrt(rho) I]
+(`h2_problem_from_ltr`): one problem, one solver stack (`jflex.design.BarrierNewton` under the spectral
+constraints of `jflex.design.SpectralConstraints`).
+
+The free gains are an affine set: vec G = g0 + E theta, E with orthonormal columns (a structure mask,
+the observer canonical form of the paper, and the feedthrough constraint D_c = 0 are all of this form).
+The solvers run on theta.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..linalg import kron_factor, kron_solve, solve_lyapunov
+from ..validation import check_option
+from ._barrier_newton import BarrierNewton, _barrier_newton_host
+from ._constraints import DEFECTIVE_CONDITION, SpectralConstraints
+from ._ltr import LTRProblem, closed_loop
+from ._ltr_derivatives import derivatives, eigen_factor
+from ._optimise import kkt_from_gradients
+from ._plant import Plant
+from ._solution import RESULTS
+
+
+# --------------------------------------------------------------------------- structure
+
+
+class ControllerStructure(eqx.Module):
+    """Which entries of K = [[D_K, C_K], [B_K, A_K]] are free, and the values of the others.
+
+    Attributes:
+        order: the controller order k >= 0 (0: static output feedback u = D_K y).
+        n_u, n_y: the plant's numbers of controls and measurements.
+        free: a boolean mask of shape (n_u + k, n_y + k), as a tuple of tuples (static).
+        fixed: the values of K at the entries that are not free, shape (n_u + k, n_y + k).
+
+    Use `ControllerStructure.full` (every entry free), `ControllerStructure.observer_canonical` (the
+    paper's eq. 17-19) or give a mask.
+    """
+
+    order: int = eqx.field(static=True)
+    n_u: int = eqx.field(static=True)
+    n_y: int = eqx.field(static=True)
+    free: tuple = eqx.field(static=True)
+    fixed: Float[Array, "a b"]
+
+    def __init__(self, order: int, n_u: int, n_y: int, free=None, fixed=None):
+        for label, v, low in (("order", order, 0), ("n_u", n_u, 1), ("n_y", n_y, 1)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise ValueError(f"ControllerStructure: {label} must be an integer >= {low}, got {v!r}")
+        shape = (n_u + order, n_y + order)
+        mask = np.ones(shape, dtype=bool) if free is None else np.asarray(free, dtype=bool)
+        if mask.shape != shape:
+            raise ValueError(f"ControllerStructure: free must have shape {shape} ((n_u + k, n_y + k)), got "
+                             f"{mask.shape}")
+        if not mask.any():
+            raise ValueError("ControllerStructure: no free entry")
+        values = np.zeros(shape) if fixed is None else np.asarray(fixed, dtype=float)
+        if values.shape != shape or not np.all(np.isfinite(values)):
+            raise ValueError(f"ControllerStructure: fixed must be a finite array of shape {shape}")
+        self.order, self.n_u, self.n_y = int(order), int(n_u), int(n_y)
+        self.free = tuple(tuple(bool(b) for b in row) for row in mask)
+        self.fixed = jnp.asarray(np.where(mask, 0.0, values))
+
+    @classmethod
+    def full(cls, n_u: int, n_y: int, order: int = 0) -> "ControllerStructure":
+        """Every entry of (A_K, B_K, C_K, D_K) free."""
+        return cls(order, n_u, n_y)
+
+    @classmethod
+    def observer_canonical(cls, obs_indices: tuple[int, ...], n_y: int) -> "ControllerStructure":
+        """The paper's compensator (eq. 17-19) in this form: D_K = 0, C_K = -H0, B_K = -N free,
+        A_K = P0 - P_w H0 (the columns of A_K that H0 selects free, the others those of P0).
+
+        Arguments:
+            obs_indices: the observability indices (l_1, ..., l_m), m = n_u, order = sum l_i.
+            n_y: the number of measurements.
+        """
+        from ._ltr import CompensatorStructure
+
+        cs = CompensatorStructure(tuple(obs_indices))
+        m, k = cs.n_inputs, cs.order
+        H0, P0 = np.asarray(cs.H0()), np.asarray(cs.P0())
+        free = np.zeros((m + k, n_y + k), dtype=bool)
+        fixed = np.zeros((m + k, n_y + k))
+        fixed[:m, n_y:] = -H0
+        free[m:, :n_y] = True
+        selected = H0.any(axis=0)
+        free[m:, n_y:][:, selected] = True
+        fixed[m:, n_y:] = np.where(selected[None, :], 0.0, P0)
+        return cls(k, m, n_y, free, fixed)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """The shape (n_u + k, n_y + k) of K."""
+        return self.n_u + self.order, self.n_y + self.order
+
+    def split(self, K) -> tuple[Array, Array, Array, Array]:
+        """(A_K, B_K, C_K, D_K) of K = [[D_K, C_K], [B_K, A_K]] (empty A_K, B_K, C_K for k = 0)."""
+        K = jnp.asarray(K)
+        m, r = self.n_u, self.n_y
+        return K[m:, r:], K[m:, :r], K[:m, r:], K[:m, :r]
+
+
+# --------------------------------------------------------------------------- problem
+
+
+class H2Problem(eqx.Module):
+    """The fixed-order H2 problem of one plant and one controller structure (module docstring).
+
+    Attributes:
+        A_aug, B_aug, C_aug: A~, B~, C~ (the closed loop is A~ - B~ G C~, G = -K).
+        B1_aug, D21_aug, C1_aug, D12_aug: B1~, D21~, C1~, D12~.
+        basis: E, (p q, n_theta), orthonormal columns: vec G = offset + E theta (row-major vec).
+        offset: g0, (p q,).
+        plant: the `Plant` (None for a problem made from an `LTRProblem`).
+        structure: the `ControllerStructure` (None for a problem made from an `LTRProblem`).
+    """
+
+    A_aug: Float[Array, "n n"]
+    B_aug: Float[Array, "n p"]
+    C_aug: Float[Array, "q n"]
+    B1_aug: Float[Array, "n w"]
+    D21_aug: Float[Array, "q w"]
+    C1_aug: Float[Array, "z n"]
+    D12_aug: Float[Array, "z p"]
+    basis: Float[Array, "pq t"]
+    offset: Float[Array, " pq"]
+    plant: Plant | None = None
+    structure: ControllerStructure | None = None
+
+    @property
+    def n_gains(self) -> tuple[int, int]:
+        """The shape (p, q) of G."""
+        return self.B_aug.shape[1], self.C_aug.shape[0]
+
+    @property
+    def n_parameters(self) -> int:
+        """The number of free parameters theta."""
+        return self.basis.shape[1]
+
+    def gain(self, theta: Float[Array, " t"]) -> Float[Array, "p q"]:
+        """G(theta) = reshape(g0 + E theta) (G = -K)."""
+        return (self.offset + self.basis @ theta).reshape(self.n_gains)
+
+    def parameters(self, G: Float[Array, "p q"]) -> Float[Array, " t"]:
+        """theta = E^T (vec G - g0): the parameters of G (its projection on the affine set)."""
+        return self.basis.T @ (jnp.asarray(G).ravel() - self.offset)
+
+
+def _null_space(M: np.ndarray, tol: float = 1e-10) -> np.ndarray:
+    """An orthonormal basis of the null space of M (columns), by the SVD."""
+    if M.size == 0:
+        return np.eye(M.shape[1])
+    _, s, Vt = np.linalg.svd(M)
+    rank = int(np.sum(s > tol * max(1.0, s[0] if s.size else 0.0)))
+    return Vt[rank:].T
+
+
+def h2_problem(plant: Plant, order: int = 0, *, structure: ControllerStructure | None = None) -> H2Problem:
+    """The H2 problem of ``plant`` for a controller of ``order`` (or of the given ``structure``).
+
+    The feedthrough D_c = D11 + D12 D_K D21 must vanish for the H2 norm to be finite: where D12 and D21
+    are both non-zero this is a linear constraint on D_K, built into the parameters (E theta spans
+    only gains that meet it).
+
+    Arguments:
+        plant: the `Plant`.
+        order: the controller order k >= 0 (ignored if ``structure`` is given).
+        structure: a `ControllerStructure` (default: every entry free).
+
+    Returns:
+        The `H2Problem`.
+
+    Raises:
+        ValueError: a structure that does not fit the plant, or one for which D_c = 0 has no solution (the
+            H2 norm is infinite for every controller of that structure: the message says so).
+    """
+    if not isinstance(plant, Plant):
+        raise ValueError(f"h2_problem needs a jflex.Plant, got {type(plant).__name__}")
+    d = plant.dimensions
+    if structure is None:
+        order = check_option("order", order, lower=0, integer=True)
+        structure = ControllerStructure.full(d["n_u"], d["n_y"], int(order))
+    if (structure.n_u, structure.n_y) != (d["n_u"], d["n_y"]):
+        raise ValueError(f"the structure is for n_u, n_y = {structure.n_u}, {structure.n_y}; the plant has "
+                         f"{d['n_u']}, {d['n_y']}")
+    k, nx, nu, ny, nw, nz = structure.order, d["n_x"], d["n_u"], d["n_y"], d["n_w"], d["n_z"]
+    A, B1, B2, C1, C2 = (np.asarray(getattr(plant, a)) for a in ("A", "B1", "B2", "C1", "C2"))
+    D11, D12, D21 = (np.asarray(getattr(plant, a)) for a in ("D11", "D12", "D21"))
+    A_aug = np.block([[A, np.zeros((nx, k))], [np.zeros((k, nx)), np.zeros((k, k))]])
+    B_aug = np.block([[B2, np.zeros((nx, k))], [np.zeros((k, nu)), np.eye(k)]])
+    C_aug = np.block([[C2, np.zeros((ny, k))], [np.zeros((k, nx)), np.eye(k)]])
+    B1_aug = np.vstack([B1, np.zeros((k, nw))])
+    D21_aug = np.vstack([D21, np.zeros((k, nw))])
+    C1_aug = np.hstack([C1, np.zeros((nz, k))])
+    D12_aug = np.hstack([D12, np.zeros((nz, k))])
+
+    p, q = structure.shape
+    mask = np.asarray(structure.free).ravel()
+    E = np.eye(p * q)[:, mask]
+    g0 = -np.asarray(structure.fixed).ravel()  # G = -K
+    # D_c(G) = D11 - D12 [G]_D D21, affine in theta: D_c = d0 + T theta.
+    def feedthrough(g):
+        return (D11 - D12 @ g.reshape(p, q)[:nu, :ny] @ D21).ravel()
+
+    d0 = feedthrough(g0)
+    T = np.stack([feedthrough(g0 + E[:, i]) - d0 for i in range(E.shape[1])], axis=1) if E.shape[1] else None
+    scale = max(1.0, float(np.max(np.abs(D11))) if D11.size else 1.0)
+    if T is not None and np.max(np.abs(T), initial=0.0) > 0:
+        theta_p = np.linalg.lstsq(T, -d0, rcond=None)[0]
+        if np.max(np.abs(d0 + T @ theta_p), initial=0.0) > 1e-10 * scale:
+            raise ValueError(_INFINITE_H2.format(name=plant.name or "the plant", k=k))
+        g0 = g0 + E @ theta_p
+        E = E @ _null_space(T)
+    elif np.max(np.abs(d0), initial=0.0) > 1e-12 * scale:
+        raise ValueError(_INFINITE_H2.format(name=plant.name or "the plant", k=k))
+    f = jnp.asarray
+    return H2Problem(f(A_aug), f(B_aug), f(C_aug), f(B1_aug), f(D21_aug), f(C1_aug), f(D12_aug), f(E), f(g0),
+                     plant, structure)
+
+
+_INFINITE_H2 = ("the H2 norm of {name} is infinite for every controller of this structure (order {k}): "
+                "D11 + D12 D_K D21 = 0 has no solution D_K")
+
+
+def h2_problem_from_ltr(problem: LTRProblem) -> H2Problem:
+    """The paper's LTR problem (eq. 24-27) as an `H2Problem` in its gain G = [N P_w].
+
+    B1~ = [B; 0] (X0~ = B1~ B1~^T), D21~ = 0, C1~ = [[K*, -H0], [0, 0]] (Q = C1~^T C1~) and
+    D12~ = [[0], [sqrt(rho) I]] (R = D12~^T D12~): J of this problem is `jflex.ltr_cost`.
+
+    Arguments:
+        problem: the `LTRProblem`.
+
+    Returns:
+        The `H2Problem` (every entry of G free; ``plant`` and ``structure`` None).
+    """
+    s, m = problem.B.shape
+    n, p = problem.B_aug.shape
+    q = problem.C_aug.shape[0]
+    y1 = jnp.concatenate([problem.K_full, -problem.structure.H0()], axis=1)
+    C1 = jnp.concatenate([y1, jnp.zeros((p, n))], axis=0)
+    D12 = jnp.concatenate([jnp.zeros((m, p)), jnp.sqrt(problem.rho) * jnp.eye(p)], axis=0)
+    B1 = jnp.zeros((n, m)).at[:s].set(problem.B)
+    return H2Problem(problem.A_aug, problem.B_aug, problem.C_aug, B1, jnp.zeros((q, m)), C1, D12,
+                     jnp.eye(p * q), jnp.zeros(p * q))
+
+
+# --------------------------------------------------------------------------- cost and derivatives
+
+
+def _loop_terms(problem: H2Problem, G):
+    Ac = closed_loop(problem, G)
+    M = problem.C1_aug - problem.D12_aug @ G @ problem.C_aug
+    N = problem.B1_aug - problem.B_aug @ G @ problem.D21_aug
+    return Ac, M, N
+
+
+def h2_cost(problem: H2Problem, G: Float[Array, "p q"], *, check: bool = True, method: str = "kron") -> Array:
+    """J(G) = ||T_zw||_2^2 of the closed loop (module docstring), by one Lyapunov solve.
+
+    Arguments:
+        problem: the `H2Problem`.
+        G: the gain (G = -K), shape ``problem.n_gains``.
+        check: raise if the closed loop is unstable (`jflex.solve_lyapunov`).
+        method: the Lyapunov algorithm, "kron" or "sign".
+
+    Returns:
+        The squared H2 norm. Differentiable through `jflex.solve_lyapunov`.
+    """
+    Ac, M, N = _loop_terms(problem, G)
+    L = solve_lyapunov(Ac, N @ N.T, check=check, method=method)
+    return jnp.trace(M @ L @ M.T)
+
+
+def h2_derivatives(problem: H2Problem, G: Float[Array, "p q"]) -> tuple[Array, Array, Array]:
+    """J(G), its gradient and its Hessian (p q, p q) in G, by one Kronecker factorisation.
+
+    The tangents along the unit gains E_k (dA = -B~ E_k C~, dM = -D12~ E_k C~, dN = -B~ E_k D21~):
+
+        dL = L^-1(dA L + L dA^T + dN N^T + N dN^T),  dS = L^-T(dA^T S + S dA + dM^T M + M^T dM),
+        d(grad) = -2 (D12~^T (dM L + M dL) C~^T + B~^T (dS L + S dL) C~^T + B~^T (dS N + S dN) D21~^T),
+
+    with L^-1(W) the X of A_c X + X A_c^T + W = 0. No stability test (the caller tests feasibility).
+    """
+    B, C, D12, D21 = problem.B_aug, problem.C_aug, problem.D12_aug, problem.D21_aug
+    Ac, M, N = _loop_terms(problem, G)
+    factor = kron_factor(Ac)
+    L = kron_solve(factor, N @ N.T)
+    S = kron_solve(factor, M.T @ M, transpose=True)
+    J = jnp.trace(M @ L @ M.T)
+    grad = -2.0 * (D12.T @ M @ L @ C.T + B.T @ S @ L @ C.T + B.T @ S @ N @ D21.T)
+
+    p, q = G.shape
+    E = jnp.eye(p * q, dtype=G.dtype).reshape(p * q, p, q)
+    dA = -jnp.einsum("ai,kij,jb->kab", B, E, C)
+    dM = -jnp.einsum("ai,kij,jb->kab", D12, E, C)
+    dN = -jnp.einsum("ai,kij,jb->kab", B, E, D21)
+    t = lambda X: jnp.swapaxes(X, -1, -2)  # noqa: E731
+    dNNt = dN @ N.T
+    dL = kron_solve(factor, dA @ L + L @ t(dA) + dNNt + t(dNNt))
+    dMtM = t(dM) @ M
+    dS = kron_solve(factor, t(dA) @ S + S @ dA + dMtM + t(dMtM), transpose=True)
+    dgrad = -2.0 * (D12.T @ (dM @ L + M @ dL) @ C.T + B.T @ (dS @ L + S @ dL) @ C.T
+                    + B.T @ (dS @ N + S @ dN) @ D21.T)
+    H = dgrad.reshape(p * q, p * q)
+    return J, grad, 0.5 * (H + H.T)
+
+
+def h2_moerder_calise_gain(problem: H2Problem, G: Float[Array, "p q"]) -> Float[Array, "p q"]:
+    """The Moerder-Calise map of the static LQ case (D21~ = 0, every gain free): the G that zeroes the
+    gradient with S and L frozen at the given G,
+
+        G+ = (D12~^T D12~)^-1 (B~^T S + D12~^T C1~) L C~^T (C~ L C~^T)^-1.
+
+    Its fixed points are the stationary points of J (Moerder and Calise, 1985).
+
+    Raises:
+        ValueError: D21~ != 0 (the frozen-S, L equation is then not solved by this formula).
+    """
+    if np.any(np.asarray(problem.D21_aug) != 0):
+        raise ValueError("h2_moerder_calise_gain needs D21 = 0 (the static LQ case)")
+    Ac, M, N = _loop_terms(problem, G)
+    L = solve_lyapunov(Ac, N @ N.T, check=False)
+    S = solve_lyapunov(Ac.T, M.T @ M, check=False)
+    C, D12 = problem.C_aug, problem.D12_aug
+    rhs = (problem.B_aug.T @ S + D12.T @ problem.C1_aug) @ L @ C.T
+    return jnp.linalg.solve(D12.T @ D12, jnp.linalg.solve((C @ L @ C.T).T, rhs.T).T)
+
+
+# --------------------------------------------------------------------------- the model on theta
+
+
+def _project(problem: H2Problem, g, H):
+    E = problem.basis
+    return E.T @ g.ravel(), E.T @ H @ E
+
+
+def _h2_model(problems: tuple[H2Problem, ...], theta_safe, constraints: SpectralConstraints):
+    """model(theta, mu) -> (phi, grad, Hessian) of phi = sum_i J_i + mu sum_i barriers_i; inf if infeasible."""
+    terms = constraints.barrier_terms("margin")
+
+    def one(problem, theta, mu):
+        G = problem.gain(theta)
+        factor = eigen_factor(closed_loop(problem, G))
+        ok = constraints.is_feasible(factor.lam) & jnp.all(jnp.isfinite(theta))
+        Gs = jnp.where(ok, G, problem.gain(theta_safe))
+        J, g, H = h2_derivatives(problem, Gs)
+        for b, gb, Hb in derivatives(problem, Gs, terms, solver="kron"):
+            J, g, H = J + mu * b, g + mu * gb, H + mu * Hb
+        gt, Ht = _project(problem, g, H)
+        return jnp.where(ok & jnp.isfinite(J), J, jnp.inf), gt, Ht
+
+    def model(theta, mu):
+        parts = [one(p, theta, mu) for p in problems]
+        return tuple(sum(x[i] for x in parts) for i in range(3))
+
+    return model
+
+
+@functools.lru_cache(maxsize=None)
+def _h2_model_factory(margin: float, max_pole_magnitude: float | None):
+    """make_model(problems, theta_safe) for `_barrier_newton_host`, one function per constraint set (so that
+    a new call with the same constraints and shapes does not recompile)."""
+    constraints = SpectralConstraints(margin, max_pole_magnitude)
+
+    def make_model(problems, theta_safe):
+        return _h2_model(problems, theta_safe, constraints)
+
+    return make_model
+
+
+def _stabilise_theta_model(problems, c):
+    """The shift-continuation function of `jflex.design.stabilising_start` (sum over the plants) on theta:
+    sum_i log trace X_i, (A_c,i - c I) X + X (.)^T + I = 0, finite iff every alpha_i < c."""
+
+    def one(problem, theta):
+        G = problem.gain(theta)
+        ok = (jnp.max(jnp.linalg.eigvals(jax.lax.stop_gradient(closed_loop(problem, G))).real) < c) & jnp.all(
+            jnp.isfinite(theta))
+        (b, g, H), = derivatives(problem, G, (("log_trace", -c),), solver="kron")
+        return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), *_project(problem, g, H)
+
+    def model(theta, mu):
+        parts = [one(p, theta) for p in problems]
+        return tuple(sum(x[i] for x in parts) for i in range(3))
+
+    return model
+
+
+def _abscissa(problems, theta):
+    return max(float(np.max(np.linalg.eigvals(np.asarray(closed_loop(p, p.gain(theta)))).real)) for p in problems)
+
+
+def _stabilise_theta(problems, theta, target, *, max_stages=60, inner=25):
+    """Shift continuation (as `jflex.design.stabilising_start`) on theta: (theta, success)."""
+    options = (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
+               ("mu_factor", 1.0), ("mu_final", 0.0))
+    for _ in range(max_stages):
+        alpha = _abscissa(problems, theta)
+        if alpha < target:
+            return theta, True
+        c = alpha + max(0.1 * abs(alpha), 0.05)
+        theta = _barrier_newton_host(_stabilise_theta_model, (problems, jnp.asarray(c)), theta, jnp.asarray(0.0),
+                                     options).G
+    return theta, _abscissa(problems, theta) < target
+
+
+# --------------------------------------------------------------------------- result and design
+
+
+class H2Design(eqx.Module):
+    """The result of `h2_design`.
+
+    Attributes:
+        h2_norm: ||T_zw||_2 of the closed loop (not its square); for several plants, the square root of
+            the sum of the squared norms. inf where no stabilising controller was found.
+        controller: (A_K, B_K, C_K, D_K), u = C_K x_K + D_K y, dx_K/dt = A_K x_K + B_K y (A_K, B_K, C_K
+            empty for order 0).
+        K: [[D_K, C_K], [B_K, A_K]].
+        theta: the free parameters.
+        converged: result == RESULTS.successful.
+        result: a `RESULTS` item.
+        kkt: the relative KKT residual (in theta, relative coordinates), stationarity and complementarity.
+        multipliers: the multipliers of the active spectral constraints.
+        spectral_abscissa: the largest real part of the closed-loop poles (over the plants).
+        h2_norm_check: the H2 norm recomputed by the matrix-sign-function Lyapunov solver.
+        iterations: barrier-Newton iterations over all starts.
+        wall_time_s: the time of the whole call.
+        stats: per start: its start's abscissa, whether it was stabilised, its end J and iterations.
+    """
+
+    h2_norm: float
+    controller: tuple
+    K: Any
+    theta: Any
+    converged: bool
+    result: RESULTS
+    kkt: float
+    stationarity: float
+    complementarity: float
+    multipliers: dict
+    spectral_abscissa: float
+    h2_norm_check: float
+    iterations: int
+    wall_time_s: float
+    margin: float
+    order: int
+    stats: dict = eqx.field(default_factory=dict)
+
+    @property
+    def message(self) -> str:
+        """The result in words."""
+        if self.result == RESULTS.no_stabilising_start:
+            return RESULTS[self.result]
+        return (f"{RESULTS[self.result]}; H2 norm {self.h2_norm:.6g}, KKT residual {self.kkt:.2e}, "
+                f"spectral abscissa {self.spectral_abscissa:.4g} (margin {self.margin:g})")
+
+
+H2_DEFAULT_STARTS = 3
+H2_START_SCALE = 0.1
+
+
+def h2_design(
+    plant: Plant | Sequence[Plant],
+    order: int = 0,
+    *,
+    margin: float = 1e-3,
+    max_pole_magnitude: float | None = None,
+    structure: ControllerStructure | None = None,
+    K0=None,
+    starts: int = H2_DEFAULT_STARTS,
+    seed: int = 0,
+    solver: BarrierNewton | None = None,
+    tol: float = 1e-6,
+) -> H2Design:
+    """A fixed-order H2 controller: minimise ||T_zw||_2 subject to the spectral constraints.
+
+    minimise sum_i ||T_zw,i(K)||_2^2 over the free entries of K, subject to alpha(A_c,i) <= -margin (and
+    every |lambda| <= max_pole_magnitude) for every plant i, by the interior point of
+    `jflex.design.BarrierNewton` (exact Hessian, `h2_derivatives`) from several stabilising starts; the
+    lowest end point is kept and certified by its KKT residual.
+
+    Arguments:
+        plant: a `Plant`, or a sequence of plants with the same n_u and n_y (one controller for all:
+            the multi-model design).
+        order: the controller order k >= 0.
+        margin: the stability margin (> 0): every closed-loop pole with Re lambda <= -margin.
+        max_pole_magnitude: optional bound on every closed-loop |lambda|.
+        structure: a `ControllerStructure` (default: every entry of K free).
+        K0: a starting K (n_u + k, n_y + k); by default seeded random starts of size `H2_START_SCALE`.
+        starts: the number of starts (K0, if given, is the first).
+        seed: the seed of the random starts (numpy ``default_rng``).
+        solver: the `BarrierNewton` to run (default ``BarrierNewton(mu0=1e-4)``).
+        tol: the KKT tolerance of ``converged``.
+
+    Returns:
+        An `H2Design`. ``converged`` False with ``result`` saying why: no start could be stabilised
+        (``no_stabilising_start``: no controller of this order with the margin was found), or the end
+        point is not a KKT point within ``tol``.
+
+    Not jit-compatible: a host loop over starts and solver chunks (each compiled once per plant shape).
+
+    Raises:
+        ValueError: bad plant, order, margin or structure, or an H2 norm infinite for every controller of
+            the structure (D11 + D12 D_K D21 = 0 unsolvable).
+    """
+    t0 = time.perf_counter()
+    plants = (plant,) if isinstance(plant, Plant) else tuple(plant)
+    if not plants or not all(isinstance(p, Plant) for p in plants):
+        raise ValueError("h2_design needs a jflex.Plant or a non-empty sequence of them")
+    margin = check_option("margin", margin, lower=0.0, strict_lower=True)
+    starts = check_option("starts", starts, lower=1, integer=True)
+    tol = check_option("tol", tol, lower=0.0, strict_lower=True)
+    if max_pole_magnitude is not None:
+        max_pole_magnitude = check_option("max_pole_magnitude", max_pole_magnitude, lower=0.0, strict_lower=True)
+    problems = tuple(h2_problem(p, order, structure=structure) for p in plants)
+    shapes = {(p.n_gains, p.n_parameters) for p in problems}
+    if len(shapes) != 1 or any(not np.allclose(p.basis, problems[0].basis) for p in problems):
+        raise ValueError("h2_design: the plants must have the same n_u, n_y and the same free parameters")
+    first = problems[0]
+    constraints = SpectralConstraints(margin, max_pole_magnitude)
+    solver = BarrierNewton(mu0=1e-4) if solver is None else solver
+
+    if first.n_parameters == 0:
+        # D11 + D12 D_K D21 = 0 (and the structure) leave one controller: it is the design, if it meets the margin.
+        theta = jnp.zeros(0)
+        stats = dict(runs=[dict(stabilised=_abscissa(problems, theta) <= -margin)], starts=1, tol=float(tol),
+                     note="no free parameter: D11 + D12 D_K D21 = 0 and the structure fix the controller")
+        if not stats["runs"][0]["stabilised"] or not _inside_bound(problems, theta, max_pole_magnitude):
+            return _not_stabilised(first, 0, t0, margin, stats)
+        return _finalise_h2(problems, theta, constraints, tol, 0, t0, margin, stats)
+
+    rng = np.random.default_rng(seed)
+    candidates = []
+    if K0 is not None:
+        K0 = np.asarray(K0, dtype=float)
+        if K0.shape != first.n_gains:
+            raise ValueError(f"K0 must have shape {first.n_gains}, got {K0.shape}")
+        candidates.append(np.asarray(first.parameters(-K0)))
+    while len(candidates) < starts:
+        candidates.append(H2_START_SCALE * rng.normal(size=first.n_parameters))
+
+    runs, iterations, best = [], 0, None
+    for theta in candidates:
+        theta, ok = _stabilise_theta(problems, jnp.asarray(theta), -margin * (1 + 1e-2) - 1e-6)
+        ok = ok and _inside_bound(problems, theta, max_pole_magnitude)
+        record = dict(stabilised=bool(ok))
+        if ok:
+            J0 = sum(float(h2_cost(p, p.gain(theta), check=False)) for p in problems)
+            mu0 = solver.mu0 * J0
+            st = _barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta, jnp.asarray(mu0),
+                                      tuple((k, v) for k, v in solver.options().items()))
+            J = sum(float(h2_cost(p, p.gain(st.G), check=False)) for p in problems)
+            feasible = all(bool(constraints.is_feasible(np.linalg.eigvals(np.asarray(closed_loop(p, p.gain(st.G))))))
+                           for p in problems)
+            record.update(cost=J if feasible else float("inf"), iterations=int(st.iterations))
+            iterations += int(st.iterations)
+            if feasible and np.isfinite(J) and J > 0 and (best is None or J < best[0]):
+                best = (J, st.G)
+        runs.append(record)
+    stats = dict(runs=runs, starts=len(candidates), tol=float(tol))
+    if best is None:
+        return _not_stabilised(first, iterations, t0, margin, stats)
+    return _finalise_h2(problems, best[1], constraints, tol, iterations, t0, margin, stats)
+
+
+def _not_stabilised(first, iterations, t0, margin, stats):
+    nan = float("nan")
+    return H2Design(float("inf"), (), None, None, False, RESULTS.no_stabilising_start, float("inf"), nan, nan, {},
+                    nan, nan, int(iterations), time.perf_counter() - t0, float(margin), int(first.structure.order),
+                    stats)
+
+
+def _inside_bound(problems, theta, bound):
+    if bound is None:
+        return True
+    return all(float(np.max(np.abs(np.linalg.eigvals(np.asarray(closed_loop(p, p.gain(theta))))))) < bound
+               for p in problems)
+
+
+def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stats):
+    """The `H2Design` at theta: independent cost check and the KKT certificate in theta."""
+    first = problems[0]
+    theta = jnp.asarray(theta)
+    J = 0.0
+    J_sign = 0.0
+    grad = np.zeros(first.n_parameters)
+    active = []
+    alpha = -np.inf
+    for p in problems:
+        G = p.gain(theta)
+        Jp, g = jax.value_and_grad(lambda G: h2_cost(p, G, check=False))(G)
+        J += float(Jp)
+        J_sign += float(h2_cost(p, G, check=False, method="sign"))
+        grad += np.asarray(p.basis.T @ g.ravel())
+        alpha = max(alpha, float(np.max(np.linalg.eigvals(np.asarray(closed_loop(p, G))).real)))
+        for name, fn, value in constraints.near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
+            gc = np.asarray(p.basis.T @ jax.grad(fn)(G).ravel())
+            active.append((f"{name}" if len(problems) == 1 else f"{name}[{len(active)}]", gc, value))
+    kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
+    trustworthy = J > 0 and abs(J_sign - J) <= 1e-6 * J
+    converged = trustworthy and kkt["kkt"] <= tol
+    result = (RESULTS.successful if converged else RESULTS.untrustworthy_cost if not trustworthy
+              else RESULTS.not_stationary)
+    K = -np.asarray(first.gain(theta))
+    controller = tuple(np.asarray(x) for x in first.structure.split(K)) if first.structure is not None else ()
+    return H2Design(float(np.sqrt(J)), controller, K, np.asarray(theta), bool(converged), result, kkt["kkt"],
+                    kkt["stationarity"], kkt["complementarity"], kkt["multipliers"], alpha,
+                    float(np.sqrt(max(J_sign, 0.0))), int(iterations), time.perf_counter() - t0, float(margin),
+                    int(first.structure.order) if first.structure is not None else 0, stats)

@@ -1,0 +1,266 @@
+"""Fixed-order H2 design for any plant (`jflex.Plant`, `jflex.h2_design`, `jflex.compleib`).
+
+The references are independent of the code under test: python-control's H2 norm of a closed loop
+assembled here with numpy from the COMPleib formulas (A + B K C, B1 + B K D21, C1 + D12 K C); scipy's
+Lyapunov solver and central differences for the derivatives; the identity that the paper's LTR cost is
+an H2 cost; the Moerder-Calise fixed point at an interior minimum.
+"""
+
+import control
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.optimize
+
+import jflex
+from jflex.design import (
+    ControllerStructure,
+    RESULTS,
+    cost_derivatives,
+    h2_derivatives,
+    h2_moerder_calise_gain,
+    h2_problem,
+    h2_problem_from_ltr,
+)
+
+MARGIN = 1e-3
+
+
+def closed_loop_numpy(plant, K, order):
+    """The closed loop (A_cl, B_cl, C_cl, D_cl) of ``plant`` under K = [[D_K, C_K], [B_K, A_K]], in numpy."""
+    A, B1, B2, C1, C2, D11, D12, D21 = (np.asarray(getattr(plant, a)) for a in
+                                        ("A", "B1", "B2", "C1", "C2", "D11", "D12", "D21"))
+    nu, ny = B2.shape[1], C2.shape[0]
+    DK, CK, BK, AK = K[:nu, :ny], K[:nu, ny:], K[nu:, :ny], K[nu:, ny:]
+    Acl = np.block([[A + B2 @ DK @ C2, B2 @ CK], [BK @ C2, AK]])
+    Bcl = np.vstack([B1 + B2 @ DK @ D21, BK @ D21])
+    Ccl = np.hstack([C1 + D12 @ DK @ C2, D12 @ CK])
+    Dcl = D11 + D12 @ DK @ D21
+    return Acl, Bcl, Ccl, Dcl
+
+
+def h2_python_control(plant, K, order):
+    Acl, Bcl, Ccl, Dcl = closed_loop_numpy(plant, K, order)
+    assert np.max(np.abs(Dcl)) == 0.0
+    return float(control.system_norm(control.ss(Acl, Bcl, Ccl, Dcl), p=2))
+
+
+@pytest.fixture(scope="module")
+def he1():
+    return jflex.compleib.load("HE1")
+
+
+@pytest.fixture(scope="module")
+def he1_static(he1):
+    """The default static design of HE1 (three seeded starts, margin 1e-3)."""
+    return jflex.h2_design(he1, 0, margin=MARGIN)
+
+
+@pytest.fixture(scope="module")
+def he1_order1(he1):
+    return jflex.h2_design(he1, 1, margin=MARGIN)
+
+
+# --------------------------------------------------------------------------- plants
+
+
+def test_compleib_has_the_66_plants_with_their_dimensions():
+    names = jflex.compleib.names()
+    assert len(names) == 66 and "HE1" in names and "AC2" in names
+    for name in ("HE1", "AC6", "CSE1"):
+        plant, info = jflex.compleib.load(name), jflex.compleib.info(name)
+        d = plant.dimensions
+        assert (d["n_x"], d["n_u"], d["n_y"], d["n_w"], d["n_z"]) == (info["nx"], info["nu"], info["ny"], info["nw"],
+                                                                       info["nz"])
+        assert plant.name == name
+    with pytest.raises(ValueError, match="unknown COMPleib plant 'HE99'"):
+        jflex.compleib.load("HE99")
+
+
+def test_plant_validation_names_the_matrix():
+    A = np.eye(3)
+    with pytest.raises(ValueError, match="Plant.B2 has shape"):
+        jflex.Plant(A=A, B1=np.ones((3, 1)), B2=np.ones((2, 1)), C1=np.ones((1, 3)), C2=np.ones((1, 3)))
+    with pytest.raises(ValueError, match="Plant.D12 must have shape"):
+        jflex.Plant(A=A, B1=np.ones((3, 1)), B2=np.ones((3, 1)), C1=np.ones((1, 3)), C2=np.ones((1, 3)),
+                    D12=np.ones((2, 1)))
+    with pytest.raises(ValueError, match="Plant.A"):
+        jflex.Plant(A=np.full((3, 3), np.nan), B1=np.ones((3, 1)), B2=np.ones((3, 1)), C1=np.ones((1, 3)),
+                    C2=np.ones((1, 3)))
+    with pytest.raises(TypeError):
+        jflex.Plant(A=A * 1j, B1=np.ones((3, 1)), B2=np.ones((3, 1)), C1=np.ones((1, 3)), C2=np.ones((1, 3)))
+
+
+def test_plant_from_statespace_splits_inputs_and_outputs(he1):
+    p = he1
+    B = np.hstack([p.B1, p.B2])
+    C = np.vstack([p.C1, p.C2])
+    D = np.block([[p.D11, p.D12], [p.D21, np.zeros((p.C2.shape[0], p.B2.shape[1]))]])
+    back = jflex.Plant.from_statespace(control.ss(p.A, B, C, D), n_w=p.B1.shape[1], n_z=p.C1.shape[0])
+    for a in ("A", "B1", "B2", "C1", "C2", "D11", "D12", "D21"):
+        np.testing.assert_array_equal(np.asarray(getattr(back, a)), np.asarray(getattr(p, a)))
+    D_bad = D.copy()
+    D_bad[-1, -1] = 1.0
+    with pytest.raises(ValueError, match="D22"):
+        jflex.Plant.from_statespace(control.ss(p.A, B, C, D_bad), n_w=p.B1.shape[1], n_z=p.C1.shape[0])
+    with pytest.raises(ValueError, match="continuous-time"):
+        jflex.Plant.from_statespace(control.ss(p.A, B, C, D, 0.1), n_w=p.B1.shape[1], n_z=p.C1.shape[0])
+
+
+# --------------------------------------------------------------------------- cost and derivatives
+
+
+def _random_plant(rng, nx=4, nw=2, nu=2, nz=3, ny=2):
+    A = rng.normal(size=(nx, nx)) - 3.0 * np.eye(nx)
+    return jflex.Plant(A=A, B1=rng.normal(size=(nx, nw)), B2=rng.normal(size=(nx, nu)), C1=rng.normal(size=(nz, nx)),
+                       C2=rng.normal(size=(ny, nx)), D12=rng.normal(size=(nz, nu)), D21=rng.normal(size=(ny, nw)))
+
+
+def test_h2_derivatives_against_scipy_differences_and_autodiff(rng):
+    # A plant with every term present (cross terms C1^T D12, D21 != 0) and a first-order controller.
+    # J is trace(M L M^T) whatever D_c (the derivative identity does not need D_c = 0).
+    plant = _random_plant(rng)
+    problem = h2_problem(plant, 1, structure=ControllerStructure.full(2, 2, 1))
+    G = jnp.asarray(0.1 * rng.normal(size=problem.n_gains))
+    J, g, H = h2_derivatives(problem, G)
+
+    def J_scipy(Gm):
+        Acl, Bcl, Ccl, _ = closed_loop_numpy(plant, -Gm, 1)
+        L = scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T)
+        return float(np.trace(Ccl @ L @ Ccl.T))
+
+    G_np = np.asarray(G)
+    assert G_np.size == 9  # K is (n_u + 1) x (n_y + 1)
+    assert float(J) == pytest.approx(J_scipy(G_np), rel=1e-11)
+    h = 1e-6
+    fd = np.zeros(G_np.size)
+    for i in range(G_np.size):
+        E = np.zeros(G_np.size)
+        E[i] = h
+        fd[i] = (J_scipy(G_np + E.reshape(G_np.shape)) - J_scipy(G_np - E.reshape(G_np.shape))) / (2 * h)
+    # Central differences at h = 1e-6: truncation ~h^2 |J'''| and rounding ~eps J / h, about 1e-9 relative.
+    np.testing.assert_allclose(np.asarray(g).ravel(), fd, rtol=1e-6, atol=1e-8 * np.abs(fd).max())
+    # The Hessian against central differences of the gradient (validated just above).
+    grad = jax.jit(lambda G: h2_derivatives(problem, G)[1])
+    H_fd = np.stack([(np.asarray(grad(G + h * E)) - np.asarray(grad(G - h * E))).ravel() / (2 * h)
+                     for E in np.eye(G_np.size).reshape(G_np.size, *G_np.shape)])
+    np.testing.assert_allclose(np.asarray(H), H_fd, rtol=1e-5, atol=1e-7 * np.abs(H_fd).max())
+
+
+def test_the_ltr_cost_is_an_h2_cost(paper_problem, start):
+    # The paper's LTR problem (eq. 24-27) as an H2 problem: the general Kronecker closed forms give the
+    # value, gradient and Hessian of the paper-specific eigen-basis closed forms.
+    h2 = h2_problem_from_ltr(paper_problem)
+    J, g, H = h2_derivatives(h2, start)
+    J_ltr, g_ltr, H_ltr = cost_derivatives(paper_problem, start)
+    assert float(J) == pytest.approx(float(J_ltr), rel=1e-10)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_ltr), rtol=1e-7, atol=1e-9 * np.abs(g_ltr).max())
+    np.testing.assert_allclose(np.asarray(H), np.asarray(H_ltr), rtol=1e-6, atol=1e-8 * np.abs(H_ltr).max())
+
+
+# --------------------------------------------------------------------------- structures
+
+
+def test_observer_canonical_structure_is_the_paper_compensator(paper_problem, start):
+    # The paper's compensator (eq. 17-20) as a ControllerStructure on the plant (A, B, C) gives, for the
+    # gain of [N P_w], the closed loop A~ - B~ G C~ of the LTR problem.
+    p = paper_problem
+    r, m = p.C.shape[0], p.B.shape[1]
+    plant = jflex.Plant(A=p.A, B1=p.B, B2=p.B, C1=np.zeros((1, p.A.shape[0])), C2=p.C)
+    structure = ControllerStructure.observer_canonical(p.structure.obs_indices, r)
+    problem = h2_problem(plant, structure=structure)
+    N, P_w = p.structure.split(start)
+    K = np.asarray(structure.fixed).copy()
+    K[m:, :r] = -np.asarray(N)
+    H0 = np.asarray(p.structure.H0())
+    K[m:, r:] = np.asarray(p.structure.P0()) - np.asarray(P_w) @ H0
+    theta = problem.parameters(-K)
+    np.testing.assert_allclose(np.asarray(problem.gain(theta)), -K, atol=1e-12)  # K lies in the structure
+    Ac = np.asarray(problem.A_aug - problem.B_aug @ problem.gain(theta) @ problem.C_aug)
+    np.testing.assert_allclose(Ac, np.asarray(jflex.design.closed_loop(p, start)), rtol=1e-12, atol=1e-12)
+
+
+def test_feedthrough_constraint_is_built_in_or_refused(rng):
+    # DIS5: D12 and D21 both non-zero, D11 = 0: every gain of the parametrisation has D12 D_K D21 = 0
+    # (for order 1: 5 of the 9 entries of K stay free; for order 0 none, only K = 0 remains).
+    plant = jflex.compleib.load("DIS5")
+    assert h2_problem(plant, 0).n_parameters == 0
+    problem = h2_problem(plant, 1)
+    D12, D21 = np.asarray(plant.D12), np.asarray(plant.D21)
+    for _ in range(3):
+        K = -np.asarray(problem.gain(jnp.asarray(rng.normal(size=problem.n_parameters))))
+        D_K = K[:D12.shape[1], :D21.shape[0]]
+        assert np.max(np.abs(D12 @ D_K @ D21)) < 1e-12 * max(1.0, np.max(np.abs(K)))
+    assert (problem.n_parameters, problem.n_gains) == (5, (3, 3))
+    # AC4: D11 != 0 and no static gain makes D11 + D12 K D21 vanish: the H2 norm is infinite.
+    with pytest.raises(ValueError, match="infinite for every controller"):
+        h2_problem(jflex.compleib.load("AC4"), 0)
+
+
+# --------------------------------------------------------------------------- design
+
+
+def test_he1_static_design_is_a_certified_minimum(he1, he1_static):
+    d = he1_static
+    assert d.converged and d.result == RESULTS.successful, d.message
+    assert d.kkt <= 1e-6
+    assert d.spectral_abscissa <= -MARGIN
+    # The H2 norm by python-control on the loop assembled here.
+    assert d.h2_norm == pytest.approx(h2_python_control(he1, d.K, 0), rel=1e-9)
+    assert d.controller[3].shape == (2, 1) and d.controller[0].shape == (0, 0)
+    # Independent local searches (scipy BFGS on the squared H2 norm by scipy's Lyapunov solver) from
+    # perturbations of the design end at no lower value.
+    rng = np.random.default_rng(1)
+
+    def J(k):
+        Acl, Bcl, Ccl, _ = closed_loop_numpy(he1, k.reshape(d.K.shape), 0)
+        if np.max(np.linalg.eigvals(Acl).real) >= -MARGIN:
+            return 1e6
+        L = scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T)
+        return float(np.trace(Ccl @ L @ Ccl.T))
+
+    for _ in range(3):
+        res = scipy.optimize.minimize(J, d.K.ravel() * np.exp(0.1 * rng.normal(size=d.K.size)), method="BFGS",
+                                      options=dict(gtol=1e-12, maxiter=2000))
+        assert res.fun >= d.h2_norm**2 * (1 - 1e-7)
+
+
+def test_he1_moerder_calise_fixed_point(he1, he1_static):
+    # HE1 has D21 = 0 (the static LQ case) and its minimum is interior (no active constraint): the
+    # Moerder-Calise map leaves the gain where it is.
+    assert he1_static.multipliers == {}
+    problem = h2_problem(he1, 0)
+    G = jnp.asarray(-he1_static.K)
+    G_next = h2_moerder_calise_gain(problem, G)
+    assert float(jnp.linalg.norm(G_next - G) / jnp.linalg.norm(G)) < 1e-6
+
+
+def test_first_order_controller_does_at_least_as_well(he1, he1_order1, he1_static):
+    # Every static gain is a first-order controller with B_K = 0 and A_K = -1 (a decoupled mode inside
+    # the margin), so the order-1 optimum is at most the static one.
+    d = he1_order1
+    assert d.converged, d.message
+    assert d.h2_norm <= he1_static.h2_norm * (1 + 1e-9)
+    assert d.h2_norm == pytest.approx(h2_python_control(he1, d.K, 1), rel=1e-9)
+    A_K, B_K, C_K, D_K = d.controller
+    assert A_K.shape == (1, 1) and B_K.shape == (1, 1) and C_K.shape == (2, 1) and D_K.shape == (2, 1)
+
+
+def test_no_stabilising_static_gain_is_reported():
+    # A double integrator measured in position: u = k y gives s^2 - k, never inside the margin.
+    plant = jflex.Plant(A=[[0.0, 1.0], [0.0, 0.0]], B1=[[0.0], [1.0]], B2=[[0.0], [1.0]], C1=[[1.0, 0.0], [0.0, 0.0]],
+                        C2=[[1.0, 0.0]], D12=[[0.0], [1.0]])
+    d = jflex.h2_design(plant, 0, starts=1)
+    assert not d.converged and d.result == RESULTS.no_stabilising_start
+    assert d.h2_norm == np.inf and "no stabilising controller" in d.message
+
+
+def test_bad_arguments_are_refused(he1):
+    with pytest.raises(ValueError, match="margin"):
+        jflex.h2_design(he1, 0, margin=-1.0)
+    with pytest.raises(ValueError, match="order"):
+        jflex.h2_design(he1, -1)
+    with pytest.raises(ValueError, match="K0 must have shape"):
+        jflex.h2_design(he1, 0, K0=np.zeros((3, 3)))
