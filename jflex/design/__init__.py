@@ -123,3 +123,4 @@ from ._h2 import h2_problem_from_ltr as h2_problem_from_ltr
 from ._optimise import kkt_from_gradients as kkt_from_gradients
 from ._plant import Plant as Plant
 from ._plant import plant_from_arrays as plant_from_arrays
+from ._h2 import h2_starts as h2_starts

@@ -539,18 +539,12 @@ def h2_design(
             the structure (D11 + D12 D_K D21 = 0 unsolvable).
     """
     t0 = time.perf_counter()
-    plants = (plant,) if isinstance(plant, Plant) else tuple(plant)
-    if not plants or not all(isinstance(p, Plant) for p in plants):
-        raise ValueError("h2_design needs a jflex.Plant or a non-empty sequence of them")
+    problems = _check_plants(plant, order, structure)
     margin = check_option("margin", margin, lower=0.0, strict_lower=True)
     starts = check_option("starts", starts, lower=1, integer=True)
     tol = check_option("tol", tol, lower=0.0, strict_lower=True)
     if max_pole_magnitude is not None:
         max_pole_magnitude = check_option("max_pole_magnitude", max_pole_magnitude, lower=0.0, strict_lower=True)
-    problems = tuple(h2_problem(p, order, structure=structure) for p in plants)
-    shapes = {(p.n_gains, p.n_parameters) for p in problems}
-    if len(shapes) != 1 or any(not np.allclose(p.basis, problems[0].basis) for p in problems):
-        raise ValueError("h2_design: the plants must have the same n_u, n_y and the same free parameters")
     first = problems[0]
     constraints = SpectralConstraints(margin, max_pole_magnitude)
     solver = BarrierNewton(mu0=1e-4) if solver is None else solver
@@ -564,26 +558,14 @@ def h2_design(
             return _not_stabilised(first, 0, t0, margin, stats)
         return _finalise_h2(problems, theta, constraints, tol, 0, t0, margin, stats)
 
-    rng = np.random.default_rng(seed)
-    candidates = []
-    if K0 is not None:
-        K0 = np.asarray(K0, dtype=float)
-        if K0.shape != first.n_gains:
-            raise ValueError(f"K0 must have shape {first.n_gains}, got {K0.shape}")
-        candidates.append(np.asarray(first.parameters(-K0)))
-    while len(candidates) < starts:
-        candidates.append(H2_START_SCALE * rng.normal(size=first.n_parameters))
-
     runs, iterations, best = [], 0, None
-    for theta in candidates:
-        theta, ok = _stabilise_theta(problems, jnp.asarray(theta), -margin * (1 + 1e-2) - 1e-6)
-        ok = ok and _inside_bound(problems, theta, max_pole_magnitude)
+    for theta, ok in _starts(problems, K0, starts, seed, margin, max_pole_magnitude):
         record = dict(stabilised=bool(ok))
         if ok:
             J0 = sum(float(h2_cost(p, p.gain(theta), check=False)) for p in problems)
             mu0 = solver.mu0 * J0
-            st = _barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta, jnp.asarray(mu0),
-                                      tuple((k, v) for k, v in solver.options().items()))
+            st = _barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
+                                      jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()))
             J = sum(float(h2_cost(p, p.gain(st.G), check=False)) for p in problems)
             feasible = all(bool(constraints.is_feasible(np.linalg.eigvals(np.asarray(closed_loop(p, p.gain(st.G))))))
                            for p in problems)
@@ -592,7 +574,7 @@ def h2_design(
             if feasible and np.isfinite(J) and J > 0 and (best is None or J < best[0]):
                 best = (J, st.G)
         runs.append(record)
-    stats = dict(runs=runs, starts=len(candidates), tol=float(tol))
+    stats = dict(runs=runs, starts=len(runs), tol=float(tol))
     if best is None:
         return _not_stabilised(first, iterations, t0, margin, stats)
     return _finalise_h2(problems, best[1], constraints, tol, iterations, t0, margin, stats)
@@ -603,6 +585,58 @@ def _not_stabilised(first, iterations, t0, margin, stats):
     return H2Design(float("inf"), (), None, None, False, RESULTS.no_stabilising_start, float("inf"), nan, nan, {},
                     nan, nan, int(iterations), time.perf_counter() - t0, float(margin), int(first.structure.order),
                     stats)
+
+
+def _starts(problems, K0, starts, seed, margin, max_pole_magnitude):
+    """(theta, stabilised) for each start: K0 (if given) and seeded normal draws of size `H2_START_SCALE`,
+    each moved inside the margin by shift continuation."""
+    first = problems[0]
+    rng = np.random.default_rng(seed)
+    candidates = []
+    if K0 is not None:
+        K0 = np.asarray(K0, dtype=float)
+        if K0.shape != first.n_gains:
+            raise ValueError(f"K0 must have shape {first.n_gains}, got {K0.shape}")
+        candidates.append(np.asarray(first.parameters(-K0)))
+    while len(candidates) < starts:
+        candidates.append(H2_START_SCALE * rng.normal(size=first.n_parameters))
+    for theta in candidates:
+        theta, ok = _stabilise_theta(problems, jnp.asarray(theta), -margin * (1 + 1e-2) - 1e-6)
+        yield theta, bool(ok and _inside_bound(problems, theta, max_pole_magnitude))
+
+
+def h2_starts(
+    plant: Plant | Sequence[Plant],
+    order: int = 0,
+    *,
+    margin: float = 1e-3,
+    max_pole_magnitude: float | None = None,
+    structure: ControllerStructure | None = None,
+    K0=None,
+    starts: int = H2_DEFAULT_STARTS,
+    seed: int = 0,
+) -> list[tuple[np.ndarray, bool]]:
+    """The starting points of `h2_design` (same arguments): a list of (theta, stabilised).
+
+    Each start (K0 if given, then seeded normal draws of size `H2_START_SCALE`) is moved inside the
+    margin by the shift continuation of `jflex.design.stabilising_start`; ``stabilised`` says whether
+    it got there. For other solvers started where `h2_design` starts (``problem.gain(theta)`` is G = -K).
+    """
+    problems = _check_plants(plant, order, structure)
+    margin = check_option("margin", margin, lower=0.0, strict_lower=True)
+    starts = check_option("starts", starts, lower=1, integer=True)
+    return [(np.asarray(t), ok) for t, ok in _starts(problems, K0, starts, seed, margin, max_pole_magnitude)]
+
+
+def _check_plants(plant, order, structure):
+    plants = (plant,) if isinstance(plant, Plant) else tuple(plant)
+    if not plants or not all(isinstance(p, Plant) for p in plants):
+        raise ValueError("h2_design needs a jflex.Plant or a non-empty sequence of them")
+    problems = tuple(h2_problem(p, order, structure=structure) for p in plants)
+    shapes = {(p.n_gains, p.n_parameters) for p in problems}
+    if len(shapes) != 1 or any(not np.allclose(p.basis, problems[0].basis) for p in problems):
+        raise ValueError("h2_design: the plants must have the same n_u, n_y and the same free parameters")
+    return problems
 
 
 def _inside_bound(problems, theta, bound):
