@@ -26,13 +26,14 @@ import numpy as np
 
 import jflex
 from jflex.design import (
+    face_point,
+    reduce_to_face,
     closed_loop,
     constraint_values,
     eigen_factor,
     face_constraints,
     face_newton,
 )
-from jflex.design._active_set import _face_point, _reduce
 from jflex.report import BOUNDED_POLE_MAGNITUDE, CANONICAL, write_csv
 
 jax.config.update("jax_enable_x64", True)
@@ -79,8 +80,8 @@ def main(argv=None):
           f"{second:.1e} (second)")
     rows, done, finished = [], 0, False
     while True:
-        point = _face_point(problem, jax.numpy.asarray(G), margin, bound, BOTH)
-        red = _reduce(point)
+        point = face_point(problem, jax.numpy.asarray(G), margin, bound, BOTH)
+        red = reduce_to_face(point)
         kkt = jflex.kkt_residual(problem, G, margin=margin, max_pole_magnitude=bound)
         ev = np.linalg.eigvalsh(np.asarray(red.H))
         nu = np.asarray(red.nu)

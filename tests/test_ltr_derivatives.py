@@ -11,8 +11,15 @@ import numpy as np
 import pytest
 from test_compensator import paper_problem_and_start
 
-import jflex.design._ltr_derivatives as ltr_derivatives
 from jflex.design import (
+    EIGENVECTOR_CONDITION_LIMIT,
+    REFINEMENT_TOLERANCE,
+    autodiff_model,
+    barrier_objective,
+    eig_solve_stacked,
+    eigenvector_condition,
+    shifted_factor,
+    spectral_barrier,
     Objective,
     cost_derivatives,
     derivatives,
@@ -21,8 +28,6 @@ from jflex.design import (
     ltr_cost,
     phi_model,
 )
-from jflex.design._ltr_derivatives import _eig_condition, _eig_solve_stacked, _shifted
-from jflex.design._optimise import _autodiff_model, _barrier, _phi
 
 MARGIN = 0.01
 
@@ -56,7 +61,7 @@ def test_log_trace_derivatives_equal_autodiff(problem_and_start, shift, solver):
     # shift = margin: the interior-point barrier; shift = -c: the stabilising start's function.
     problem, G = problem_and_start
     b, g, H = jax.jit(lambda G: log_trace_derivatives(problem, G, shift=shift, solver=solver))(G)
-    f = lambda G: _barrier(problem, G, shift, None)  # noqa: E731
+    f = lambda G: spectral_barrier(problem, G, shift, None)  # noqa: E731
     assert abs(float(b) - float(f(G))) <= 1e-12 * abs(float(f(G)))
     assert _rel(g, jax.grad(f)(G)) < 1e-10
     assert _rel(H, jax.hessian(f)(G).reshape(G.size, G.size)) < 1e-10
@@ -69,14 +74,14 @@ def _max_pole(problem, G):
 @pytest.mark.parametrize("bounded", [False, True])
 @pytest.mark.parametrize("formulation", ["margin", "shifted"])
 def test_phi_model_equals_autodiff_of_phi(problem_and_start, formulation, bounded):
-    # The optimiser's model is the exact (value, gradient, Hessian) of _phi, and inf where infeasible;
+    # The optimiser's model is the exact (value, gradient, Hessian) of barrier_objective, and inf where infeasible;
     # bounded: with the pole-magnitude barrier at 1.2 times the start's largest |pole|.
     problem, G = problem_and_start
     bound = 1.2 * _max_pole(problem, G) if bounded else None
     obj = Objective(problem, G)
     mu = 1e-2 * float(ltr_cost(problem, G, check=False))
     closed = jax.jit(phi_model(obj, formulation, MARGIN, bound))
-    auto = jax.jit(_autodiff_model(lambda G, mu: _phi(obj, G, mu, formulation, MARGIN, bound)))
+    auto = jax.jit(autodiff_model(lambda G, mu: barrier_objective(obj, G, mu, formulation, MARGIN, bound)))
     for a, b in zip(closed(G, mu), auto(G, mu)):
         assert _rel(a, b) < 1e-10
     # A gain that destabilises the loop (10x the start, sign flipped) has phi = inf.
@@ -113,8 +118,8 @@ def test_cayley_barrier_derivatives_equal_autodiff(problem_and_start, factor):
 def _eig_solve(factor, Q, *, shift=0.0, transpose=False, refine=2):
     """One equation A_s X + X A_s^T + Q = 0 (transposed if asked), A_s = A + shift I, by the library's
     stacked eigen-basis solve: (X, its relative residual)."""
-    lam, As = _shifted(factor, shift)
-    X, residual, _ = _eig_solve_stacked(factor.V, factor.Vinv, Q[None], lam[None], As[None],
+    lam, As = shifted_factor(factor, shift)
+    X, residual, _ = eig_solve_stacked(factor.V, factor.Vinv, Q[None], lam[None], As[None],
                                         transpose=transpose, refine=refine)
     return X[0], residual
 
@@ -135,7 +140,7 @@ def test_eig_solve_residual_and_condition():
     # A nearly defective matrix (a Jordan block split by 1e-12): the eigenvector matrix has a
     # condition number of about 1 / 1e-12, above the limit at which "auto" falls back to Kronecker.
     J = jnp.asarray([[-1.0, 1.0], [0.0, -1.0 - 1e-12]])
-    assert float(_eig_condition(eigen_factor(J))) > ltr_derivatives.EIGENVECTOR_CONDITION_LIMIT
+    assert float(eigenvector_condition(eigen_factor(J))) > EIGENVECTOR_CONDITION_LIMIT
 
 
 def test_eig_solve_refines_only_above_rounding():
@@ -143,7 +148,7 @@ def test_eig_solve_refines_only_above_rounding():
     # already there is returned unrefined (bitwise the refine=0 solution), one above it is refined
     # until it is below. Loops A = S diag(lam) S^-1 with eigenvector matrices S of condition 1e2.
     rng = np.random.default_rng(5)
-    tol = ltr_derivatives.REFINEMENT_TOLERANCE
+    tol = REFINEMENT_TOLERANCE
     refined, unrefined = 0, 0
     for _ in range(6):
         S = (np.linalg.qr(rng.normal(size=(12, 12)))[0] @ np.diag(np.logspace(0, -2, 12))
@@ -162,6 +167,10 @@ def test_eig_solve_refines_only_above_rounding():
 
 
 def test_auto_solver_falls_back_to_kronecker(problem_and_start, monkeypatch):
+    # White-box on purpose: the only test that reaches into the module (its eigen-basis terms), to make
+    # the two branches of "auto" tell apart.
+    import jflex.design._ltr_derivatives as ltr_derivatives
+
     # An eigen-basis cost term made wrong (doubled) and every residual counted as inaccurate (tolerance
     # below zero): "auto" must return the Kronecker numbers, "eig" the wrong ones.
     # `derivatives` is compiled and cached: the patches are seen by its uncompiled function only.
@@ -206,7 +215,7 @@ def test_stabilising_function_near_zero_gain(problem_and_start):
     factor = eigen_factor(problem.A_aug - problem.B_aug @ G_small @ problem.C_aug)
     c = float(jnp.max(factor.lam.real)) + 0.05
     b, g, H = jax.jit(lambda G: log_trace_derivatives(problem, G, shift=-c))(G_small)
-    f = lambda G: _barrier(problem, G, -c, None)  # noqa: E731
+    f = lambda G: spectral_barrier(problem, G, -c, None)  # noqa: E731
     assert abs(float(b) - float(f(G_small))) <= 1e-10 * abs(float(f(G_small)))
     assert _rel(g, jax.grad(f)(G_small)) < 1e-8
     assert _rel(H, jax.hessian(f)(G_small).reshape(G.size, G.size)) < 1e-8

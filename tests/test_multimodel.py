@@ -11,19 +11,20 @@ from test_sweep import (
 
 import jflex
 from jflex.batch import (
+    aggregate_model,
     BATCH_DEFAULTS,
     gain_schedule,
     multi_model_design,
 )
-from jflex.batch._multimodel import _multi_model
 from jflex.design import (
+    autodiff_model,
+    barrier_objective,
     CompensatorStructure,
     Objective,
     design_compensator,
     ltr_cost,
     ltr_problem,
 )
-from jflex.design._optimise import _autodiff_model, _phi
 
 # q2 = 180 deg: the start (stable at q2 = 0) is unstable there, so that element must be flagged, not optimised.
 SCHEDULE_Q2 = np.deg2rad([0.0, 20.0, 180.0])
@@ -144,11 +145,11 @@ def test_multi_model_derivatives_are_those_of_the_aggregate(paper_mu_params, sta
     mu, T = 1e-2 * max(costs), 0.5 * abs(costs[0] - costs[1])  # both softmax weights well inside (0, 1)
 
     def phi(G, mu):
-        v = jnp.stack([_phi(o, G, mu, "margin", 0.01, None) for o in objs])
+        v = jnp.stack([barrier_objective(o, G, mu, "margin", 0.01, None) for o in objs])
         return jnp.sum(v) if aggregate == "sum" else T * jax.nn.logsumexp(v / T)
 
-    closed = jax.jit(_multi_model(objs, 0.01, T, aggregate))(start.G, mu)
-    auto = jax.jit(_autodiff_model(phi))(start.G, mu)
+    closed = jax.jit(aggregate_model(objs, 0.01, T, aggregate))(start.G, mu)
+    auto = jax.jit(autodiff_model(phi))(start.G, mu)
     for a, b in zip(closed, auto):
         assert float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b))) < 1e-10
 

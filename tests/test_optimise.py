@@ -6,6 +6,7 @@ import pytest
 import scipy.linalg
 
 from jflex.design import (
+    barrier_newton_host,
     Objective,
     barrier_newton_run,
     closed_loop,
@@ -16,7 +17,6 @@ from jflex.design import (
     moerder_calise,
     phi_model,
 )
-from jflex.design._barrier_newton import _barrier_newton_host
 
 MARGIN = 0.01
 
@@ -319,7 +319,7 @@ def test_chunked_host_loop_equals_while_loop(paper_problem, start):
     obj = Objective(paper_problem, start)
     mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
     opts = dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=10, max_stages=200)
-    host = _barrier_newton_host(_kron_phi_model, (obj, "margin", MARGIN, None), start, mu0,
+    host = barrier_newton_host(_kron_phi_model, (obj, "margin", MARGIN, None), start, mu0,
                                 tuple(sorted(opts.items())) + (("max_iterations", jnp.asarray(75)),))
     loop = jax.jit(lambda G0, mu0: barrier_newton_run(_kron_phi_model(obj, "margin", MARGIN, None), G0, mu0,
                                                        max_iterations=75, **opts))(start, mu0)
@@ -345,9 +345,9 @@ def test_two_phase_model_equals_eager_model(paper_problem, start):
                              max_stages=200).items())) + (("max_iterations", jnp.asarray(30)),)
 
     iterates = []
-    split = _barrier_newton_host(phi_model, (obj, "margin", MARGIN, None), start, mu0, opts,
+    split = barrier_newton_host(phi_model, (obj, "margin", MARGIN, None), start, mu0, opts,
                                  lambda began, Gs, ran: iterates.extend(np.asarray(Gs)[np.asarray(ran)]))
-    kron = _barrier_newton_host(_kron_phi_model, (obj, "margin", MARGIN, None), start, mu0, opts)
+    kron = barrier_newton_host(_kron_phi_model, (obj, "margin", MARGIN, None), start, mu0, opts)
     rejected = sum(np.array_equal(a, b) for a, b in zip([np.asarray(start)] + iterates, iterates))
     assert len(iterates) == 30 and rejected >= 2 and int(split.stage) >= 2
     assert int(split.stage) == int(kron.stage)

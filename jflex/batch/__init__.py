@@ -27,3 +27,4 @@ from ._sweep import q2_grid_with_zero as q2_grid_with_zero
 from ._sweep import scaled_fast_subsystem as scaled_fast_subsystem
 from ._sweep import sweep as sweep
 from ._sweep import sweep_parameters as sweep_parameters
+from ._multimodel import aggregate_model as aggregate_model

@@ -278,8 +278,8 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def _multi_model(objs, margin, temperature, aggregate):
-    """model(G, mu) -> (value, gradient, Hessian) of the sum or T log sum exp(phi_i / T) of the phi_i of `_phi`.
+def aggregate_model(objs, margin, temperature, aggregate):
+    """model(G, mu) -> (value, gradient, Hessian) of the sum or T log sum exp(phi_i / T) of the phi_i of `barrier_objective`.
 
     A Python loop over the configurations (unrolled), not a vmap: a vmap inside the
     while_loop body deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see gain_schedule).
@@ -306,7 +306,7 @@ def _multi_model(objs, margin, temperature, aggregate):
 
 @eqx.filter_jit
 def _multi_model_run(objs, G0, mu0, margin, temperature, aggregate, opts):
-    model = _multi_model(objs, margin, temperature, aggregate)
+    model = aggregate_model(objs, margin, temperature, aggregate)
     return barrier_newton_run(model, G0, mu0, mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
                                inner_tol=opts["inner_tol"], max_inner=opts["max_inner"],
                                max_iterations=opts["max_iterations"], max_stages=opts["max_stages"])

@@ -124,3 +124,15 @@ from ._optimise import kkt_from_gradients as kkt_from_gradients
 from ._plant import Plant as Plant
 from ._plant import plant_from_arrays as plant_from_arrays
 from ._h2 import h2_starts as h2_starts
+from ._barrier_newton import autodiff_model as autodiff_model
+from ._barrier_newton import barrier_newton_host as barrier_newton_host
+from ._barrier_newton import barrier_objective as barrier_objective
+from ._barrier_newton import spectral_barrier as spectral_barrier
+from ._ltr_derivatives import EIGEN_RESIDUAL_TOLERANCE as EIGEN_RESIDUAL_TOLERANCE
+from ._ltr_derivatives import EIGENVECTOR_CONDITION_LIMIT as EIGENVECTOR_CONDITION_LIMIT
+from ._ltr_derivatives import REFINEMENT_TOLERANCE as REFINEMENT_TOLERANCE
+from ._ltr_derivatives import eig_solve_stacked as eig_solve_stacked
+from ._ltr_derivatives import eigenvector_condition as eigenvector_condition
+from ._ltr_derivatives import shifted_factor as shifted_factor
+from ._active_set import face_point as face_point
+from ._active_set import reduce_to_face as reduce_to_face

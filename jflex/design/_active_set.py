@@ -248,7 +248,17 @@ class _FacePoint(eqx.Module):
     cons: FaceConstraints
 
 
-def _face_point(problem, G, margin, bound, active, skip_fallback=False):
+def face_point(problem, G, margin, bound, active, skip_fallback=False):
+    """The face method's view of G: J with its gradient and Hessian in relative coordinates (G o .) and the
+    active constraints' values, Jacobian and Hessians (`face_constraints`).
+
+    Arguments:
+        problem: the `LTRProblem`.
+        G: the gain.
+        margin, bound: the spectral constraints.
+        active: the names of the active constraints (`jflex.design.CONSTRAINT_TYPES`).
+        skip_fallback: as in `jflex.design.derivatives`.
+    """
     factor = eigen_factor(closed_loop(problem, G))
     J, g, H = derivatives(problem, G, (("cost", 0.0),), factor=factor, skip_fallback=skip_fallback)[0]
     s = G.ravel()
@@ -264,7 +274,9 @@ class _Reduced(NamedTuple):
     stationarity: Array  # |G o (grad J + sum nu_i grad c_i)| / J
 
 
-def _reduce(pt: _FacePoint) -> _Reduced:
+def reduce_to_face(pt: _FacePoint) -> _Reduced:
+    """The least-squares multipliers nu at a `face_point` and the Lagrangian's gradient and Hessian reduced
+    to the tangent space of the active constraints (the basis Z of the null space of their Jacobian)."""
     A = pt.cons.jacobian
     k = A.shape[1]
     nu = jnp.linalg.lstsq(A, -pt.gx)[0]
@@ -307,7 +319,7 @@ class FaceObjective(eqx.Module):
 
 
 def _converged(pt, tol):
-    red = _reduce(pt)
+    red = reduce_to_face(pt)
     return (red.stationarity <= tol) & jnp.all(red.nu >= 0)
 
 
@@ -342,19 +354,19 @@ class FaceNewton(AbstractDesignSolver):
     def init(self, objective, G0):
         problem, margin, bound, active = objective.problem, objective.margin, objective.bound, objective.active
         G0, _ = project_onto_face(problem, G0, margin, bound, active)
-        point0 = _face_point(problem, G0, margin, bound, active)
+        point0 = face_point(problem, G0, margin, bound, active)
         return _FaceState(point0, jnp.asarray(self.initial_radius), jnp.asarray(0), jnp.asarray(0),
                           _converged(point0, self.tol), jnp.asarray(False))
 
     def step(self, objective, st):
         problem, margin, bound, active = objective.problem, objective.margin, objective.bound, objective.active
         pt = st.point
-        red = _reduce(pt)
+        red = reduce_to_face(pt)
         y = trust_region_step(red.g, red.H, st.radius)
         predicted = -(red.g @ y + 0.5 * y @ red.H @ y)
         trial, _ = project_onto_face(problem, pt.G * (1.0 + (red.Z @ y).reshape(pt.G.shape)), margin, bound, active)
         feasible = _feasible(problem, trial, margin, bound, active)
-        new = _face_point(problem, trial, margin, bound, active, skip_fallback=~feasible)
+        new = face_point(problem, trial, margin, bound, active, skip_fallback=~feasible)
         ratio, in_noise = self.update.ratio(pt.J, new.J, predicted)
         accept = feasible & jnp.isfinite(new.J) & (new.J > 0) & self.update.accept(pt.J, new.J, ratio, in_noise)
         radius = self.update.radius(st.radius, ratio, accept, jnp.linalg.norm(y))
@@ -375,7 +387,7 @@ class FaceNewton(AbstractDesignSolver):
 
 @eqx.filter_jit
 def _reduce_jit(pt):
-    return _reduce(pt)
+    return reduce_to_face(pt)
 
 
 class FaceResult(NamedTuple):

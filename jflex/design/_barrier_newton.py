@@ -49,7 +49,20 @@ def is_feasible(obj, G, margin, max_pole_magnitude):
     return SpectralConstraints(margin, max_pole_magnitude).is_feasible(ev) & jnp.all(jnp.isfinite(G))
 
 
-def _barrier(problem, G, margin, max_pole_magnitude):
+def spectral_barrier(problem, G, margin, max_pole_magnitude):
+    """B(G) = log trace X_m [+ log trace X_r] (module docstring) by `jflex.solve_lyapunov`, differentiable by JAX.
+
+    The reference against which the tests check the closed forms; no feasibility test (the caller's).
+
+    Arguments:
+        problem: the `LTRProblem` (or any problem with A_aug, B_aug, C_aug).
+        G: the gain.
+        margin: the shift of the margin barrier (the margin; -c for the stabilising start's function).
+        max_pole_magnitude: the radius of the pole-magnitude barrier, or None.
+
+    Returns:
+        The scalar barrier.
+    """
     n = problem.A_aug.shape[0]
     eye = jnp.eye(n)
     Ac = closed_loop(problem, G)
@@ -60,8 +73,21 @@ def _barrier(problem, G, margin, max_pole_magnitude):
     return b
 
 
-def _phi(problem, G, mu, formulation, margin, max_pole_magnitude):
-    """phi(G, mu): J (J of the shifted loop for "shifted") plus mu times the barrier; inf where infeasible."""
+def barrier_objective(problem, G, mu, formulation, margin, max_pole_magnitude):
+    """phi(G, mu): J (J of the shifted loop for "shifted") plus mu times the barrier; inf where infeasible.
+
+    By `jflex.solve_lyapunov` (differentiable by JAX): the function whose closed-form model `phi_model` is.
+
+    Arguments:
+        problem: an `Objective` (the problem and a feasible gain used in place of infeasible ones).
+        G: the gain.
+        mu: the barrier weight.
+        formulation: "margin" or "shifted".
+        margin, max_pole_magnitude: the spectral constraints.
+
+    Returns:
+        phi (inf where G violates a constraint).
+    """
     ok = is_feasible(problem, G, margin, max_pole_magnitude)
     # Infeasible points are mapped to a fixed stable loop before the solves so
     # that no NaN is produced; their value is then replaced by inf.
@@ -69,9 +95,9 @@ def _phi(problem, G, mu, formulation, margin, max_pole_magnitude):
     if formulation == "shifted":
         value = ltr_cost(problem.problem, Gs, shift=margin, check=False)
         if max_pole_magnitude is not None:
-            value = value + mu * _barrier(problem.problem, Gs, 0.0, max_pole_magnitude)
+            value = value + mu * spectral_barrier(problem.problem, Gs, 0.0, max_pole_magnitude)
     else:
-        value = ltr_cost(problem.problem, Gs, check=False) + mu * _barrier(
+        value = ltr_cost(problem.problem, Gs, check=False) + mu * spectral_barrier(
             problem.problem, Gs, margin, max_pole_magnitude)
     return jnp.where(ok & jnp.isfinite(value) & (value > 0), value, jnp.inf)
 
@@ -83,7 +109,7 @@ class Objective(eqx.Module):
     G_safe: Array
 
 
-def _autodiff_model(phi):
+def autodiff_model(phi):
     """model(G, mu) -> (phi, grad phi, Hessian (k, k)) by ``jax.value_and_grad`` and ``jax.hessian``.
 
     The reference against which the tests check the closed forms of `phi_model`.
@@ -134,7 +160,7 @@ def _as_model(model) -> _Model:
 
 
 def phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
-    """The `_Model` of `_phi`, the same function (inf where infeasible).
+    """The `_Model` of `barrier_objective`, the same function (inf where infeasible).
 
     The derivatives are the closed forms of `jflex.design`: one
     eigendecomposition of the closed loop serves the feasibility test, J, the
@@ -145,7 +171,7 @@ def phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
     (`term_derivatives`) adds the adjoint solves, the Hessians and, where the
     eigen basis is not accurate, the Kronecker fallback.
     """
-    # The terms of `_phi`: J (shifted: at the margin) and the barriers of `_barrier` times mu (shifted: at margin 0).
+    # The terms of `barrier_objective`: J (shifted: at the margin) and the barriers of `spectral_barrier` times mu (shifted: at margin 0).
     constraints = SpectralConstraints(margin, max_pole_magnitude)
     terms = ((("cost", margin),) if formulation == "shifted" else (("cost", 0.0),)) + constraints.barrier_terms(
         formulation)
@@ -414,7 +440,7 @@ def barrier_newton_run(model, G0, mu0, **loop_options):
     return loop(BarrierNewton(**loop_options), _FunctionObjective(lambda: model, (), mu0), G0)
 
 
-def _barrier_newton_host(make_model, args, G0, mu0, loop_options, on_chunk=None):
+def barrier_newton_host(make_model, args, G0, mu0, loop_options, on_chunk=None):
     """`BarrierNewton` with the model ``make_model(*args)``, driven in chunks; the final state.
 
     ``loop_options``: (name, value) pairs of `BarrierNewton` fields (mu0 excluded); ``on_chunk`` as in

@@ -45,7 +45,7 @@ from jaxtyping import Array, Float
 
 from ..linalg import kron_factor, kron_solve, solve_lyapunov
 from ..validation import check_option
-from ._barrier_newton import BarrierNewton, _barrier_newton_host
+from ._barrier_newton import BarrierNewton, barrier_newton_host
 from ._constraints import DEFECTIVE_CONDITION, SpectralConstraints
 from ._ltr import LTRProblem, closed_loop
 from ._ltr_derivatives import derivatives, eigen_factor
@@ -393,7 +393,7 @@ def _h2_model(problems: tuple[H2Problem, ...], theta_safe, constraints: Spectral
 
 @functools.lru_cache(maxsize=None)
 def _h2_model_factory(margin: float, max_pole_magnitude: float | None):
-    """make_model(problems, theta_safe) for `_barrier_newton_host`, one function per constraint set (so that
+    """make_model(problems, theta_safe) for `barrier_newton_host`, one function per constraint set (so that
     a new call with the same constraints and shapes does not recompile)."""
     constraints = SpectralConstraints(margin, max_pole_magnitude)
 
@@ -434,7 +434,7 @@ def _stabilise_theta(problems, theta, target, *, max_stages=60, inner=25):
         if alpha < target:
             return theta, True
         c = alpha + max(0.1 * abs(alpha), 0.05)
-        theta = _barrier_newton_host(_stabilise_theta_model, (problems, jnp.asarray(c)), theta, jnp.asarray(0.0),
+        theta = barrier_newton_host(_stabilise_theta_model, (problems, jnp.asarray(c)), theta, jnp.asarray(0.0),
                                      options).G
     return theta, _abscissa(problems, theta) < target
 
@@ -564,7 +564,7 @@ def h2_design(
         if ok:
             J0 = sum(float(h2_cost(p, p.gain(theta), check=False)) for p in problems)
             mu0 = solver.mu0 * J0
-            st = _barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
+            st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
                                       jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()))
             J = sum(float(h2_cost(p, p.gain(st.G), check=False)) for p in problems)
             feasible = all(bool(constraints.is_feasible(np.linalg.eigvals(np.asarray(closed_loop(p, p.gain(st.G))))))

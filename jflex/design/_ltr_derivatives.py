@@ -54,7 +54,7 @@ eigenvector matrix is numerically singular (a nearly defective A_c), and the
 Kronecker one otherwise (a `lax.cond`: under vmap both are computed).
 
 The terms of one loop share the eigenvectors, so their equations are solved in
-one stacked pass (`_eig_solve_stacked`: the primal equations of every term at
+one stacked pass (`eig_solve_stacked`: the primal equations of every term at
 once, then the adjoint ones) and their pair Hessians in one batched
 contraction. The eigen-basis and Kronecker solvers agree to rounding or to the
 conditioning of the point (near the margin the barrier's trace is itself
@@ -98,12 +98,13 @@ class EigenFactor(NamedTuple):
 
 
 def eigen_factor(A: Float[Array, "n n"]) -> EigenFactor:
-    """The eigendecomposition of A (for `_eig_solve_stacked`)."""
+    """The eigendecomposition of A (for `eig_solve_stacked`)."""
     lam, V = jnp.linalg.eig(A)
     return EigenFactor(A, lam, V, jnp.linalg.inv(V))
 
 
-def _eig_condition(factor: EigenFactor) -> Float[Array, ""]:
+def eigenvector_condition(factor: EigenFactor) -> Float[Array, ""]:
+    """|V|_F |V^-1|_F of an `EigenFactor`: above `EIGENVECTOR_CONDITION_LIMIT` "auto" uses the Kronecker solves."""
     return jnp.linalg.norm(factor.V) * jnp.linalg.norm(factor.Vinv)
 
 
@@ -112,7 +113,7 @@ def _inverse_sums(lam: Complex[Array, "*k n"]) -> Complex[Array, "*k n n"]:
     return 1.0 / (lam[..., :, None] + lam[..., None, :])
 
 
-def _eig_solve_stacked(V, W, Q, lam, A, *, transpose=False, refine=2):
+def eig_solve_stacked(V, W, Q, lam, A, *, transpose=False, refine=2):
     """X_k with A_k X_k + X_k A_k^T + Q_k = 0 (A_k^T X_k + X_k A_k + Q_k = 0 if transpose), for a stack k.
 
     Every A_k = V diag(lam_k) V^-1 shares the eigenvectors V (W = V^-1): the
@@ -163,8 +164,8 @@ def _eig_solve_stacked(V, W, Q, lam, A, *, transpose=False, refine=2):
     return X, relative, F
 
 
-def _shifted(factor: EigenFactor, shift):
-    """The eigenvalues and the matrix of A + shift I."""
+def shifted_factor(factor: EigenFactor, shift):
+    """The eigenvalues and the matrix of A + shift I, for `eig_solve_stacked` (same eigenvectors)."""
     return factor.lam + shift, factor.A + shift * jnp.eye(factor.A.shape[0], dtype=factor.A.dtype)
 
 
@@ -216,7 +217,7 @@ class _EigTerm(NamedTuple):
 def _cost_system(problem: LTRProblem, G, factor: EigenFactor, shift):
     RGC = problem.R @ G @ problem.C_aug
     Qt = problem.Q + problem.C_aug.T @ G.T @ RGC
-    return (RGC, Qt), problem.X0, *_shifted(factor, shift)
+    return (RGC, Qt), problem.X0, *shifted_factor(factor, shift)
 
 
 def _cost_tangent(problem: LTRProblem, prep, S):
@@ -241,7 +242,7 @@ def _eye_like(A):
 
 
 def _log_trace_system(problem: LTRProblem, G, factor: EigenFactor, shift):
-    return None, _eye_like(factor.A), *_shifted(factor, shift)
+    return None, _eye_like(factor.A), *shifted_factor(factor, shift)
 
 
 def _log_trace_tangent(problem: LTRProblem, prep, S):
@@ -427,7 +428,7 @@ def term_values(
     systems = [_EIG_TERMS[kind].system(problem, G, factor, parameter) for kind, parameter in terms]
     preps = tuple(s[0] for s in systems)
     Q, lam, A_t = (jnp.stack([s[i] for s in systems]) for i in (1, 2, 3))
-    X, residual, F = _eig_solve_stacked(factor.V, factor.Vinv, Q, lam, A_t)
+    X, residual, F = eig_solve_stacked(factor.V, factor.Vinv, Q, lam, A_t)
     values = tuple(_EIG_TERMS[kind].value(prep, X[k]) for k, ((kind, _), prep) in enumerate(zip(terms, preps)))
     return TermValues(values, residual, (preps, X, F, lam, A_t))
 
@@ -461,7 +462,7 @@ def term_derivatives(
     kinds = [_EIG_TERMS[kind] for kind, _ in terms]
     V, W = factor.V, factor.Vinv
     Q_s = jnp.stack([t.adjoint(problem, prep) for t, prep in zip(kinds, preps)])
-    S, residual_S, _ = _eig_solve_stacked(V, W, Q_s, lam, A_t, transpose=True)
+    S, residual_S, _ = eig_solve_stacked(V, W, Q_s, lam, A_t, transpose=True)
     tangents = [t.tangent(problem, prep, S[k]) for k, (t, prep) in enumerate(zip(kinds, preps))]
     B_t, C_t, U = (jnp.stack([tg[i] for tg in tangents]) for i in range(3))
     XCt = X @ jnp.swapaxes(C_t, -1, -2)
@@ -473,7 +474,7 @@ def term_derivatives(
     if solver == "eig":
         return out
     residual = jnp.maximum(first.residual, residual_S)
-    accurate = (residual <= EIGEN_RESIDUAL_TOLERANCE) & (_eig_condition(factor) <= EIGENVECTOR_CONDITION_LIMIT)
+    accurate = (residual <= EIGEN_RESIDUAL_TOLERANCE) & (eigenvector_condition(factor) <= EIGENVECTOR_CONDITION_LIMIT)
     return jax.lax.cond(accurate | skip_fallback, lambda: out, lambda: _by_kron(problem, G, terms))
 
 

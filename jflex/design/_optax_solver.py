@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._barrier_newton import Objective, _phi
+from ._barrier_newton import Objective, barrier_objective
 from ._constraints import SpectralConstraints
 from ._iterate import AbstractDesignSolver, SolverOutcome
 from ._ltr import ltr_cost
@@ -31,7 +31,7 @@ def _optax_parts(obj, scale, mu, formulation, margin, max_pole_magnitude, which,
             max_backtracking_steps=40, store_grad=True))
     else:
         opt = optax.adam(learning_rate)
-    f = lambda x: _phi(obj, x * scale, mu, formulation, margin, max_pole_magnitude)
+    f = lambda x: barrier_objective(obj, x * scale, mu, formulation, margin, max_pole_magnitude)
     return opt, f
 
 

@@ -44,15 +44,15 @@ from ._ltr import (
     cost_check,
     ltr_cost,
 )
-from ._barrier_newton import (  # noqa: F401  (_autodiff_model, _barrier, _phi: the tests' references)
+from ._barrier_newton import (  # noqa: F401
     BarrierNewton,
     Objective,
-    _autodiff_model,
-    _barrier,
-    _barrier_newton_host,
+    autodiff_model,
+    spectral_barrier,
+    barrier_newton_host,
     _eigvals,
     _factor_below,
-    _phi,
+    barrier_objective,
     barrier_newton_run,
     is_feasible,
     phi_model,

@@ -16,7 +16,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..linalg import spectral_abscissa
-from ._barrier_newton import _barrier_newton_host, _eigvals, _factor_below, sum_models
+from ._barrier_newton import barrier_newton_host, _eigvals, _factor_below, sum_models
 from ._ltr import LTRProblem, _check_gain, closed_loop
 from ._ltr_derivatives import derivatives
 
@@ -151,7 +151,7 @@ def _stabilise_model(problems, c):
 def _stabilise_stage(problems, G, c, inner):
     options = (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
                ("mu_factor", 1.0), ("mu_final", 0.0))
-    st = _barrier_newton_host(_stabilise_model, (problems, c), G, jnp.asarray(0.0), options)
+    st = barrier_newton_host(_stabilise_model, (problems, c), G, jnp.asarray(0.0), options)
     return st.G
 
 
