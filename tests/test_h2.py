@@ -206,6 +206,8 @@ def test_he1_static_design_is_a_certified_minimum(he1, he1_static):
     d = he1_static
     assert d.converged and d.result == RESULTS.successful, d.message
     assert d.kkt <= 1e-6
+    # The README's number (pinned: recomputed by python-control below and a local minimum for scipy).
+    assert d.h2_norm == pytest.approx(0.0953640, rel=1e-5)
     assert d.spectral_abscissa <= -MARGIN
     # The H2 norm by python-control on the loop assembled here.
     assert d.h2_norm == pytest.approx(h2_python_control(he1, d.K, 0), rel=1e-9)
@@ -242,6 +244,7 @@ def test_first_order_controller_does_at_least_as_well(he1, he1_order1, he1_stati
     # the margin), so the order-1 optimum is at most the static one.
     d = he1_order1
     assert d.converged, d.message
+    assert d.h2_norm == pytest.approx(0.0875983, rel=1e-5)  # the README's number
     assert d.h2_norm <= he1_static.h2_norm * (1 + 1e-9)
     assert d.h2_norm == pytest.approx(h2_python_control(he1, d.K, 1), rel=1e-9)
     A_K, B_K, C_K, D_K = d.controller
