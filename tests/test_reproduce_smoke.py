@@ -32,7 +32,8 @@ LQR = {"K_Pf", "K_Df", "K_Pf_paper", "K_Df_paper", "damping", "damping_paper", "
        "sigma_min_frequency", "sigma_min_paper_bound"}
 COMPENSATOR = {
     "obs_indices", "rho", "formulation", "stability_margin", "max_pole_magnitude", "N", "P_w", "cost", "grad_norm",
-    "converged", "message", "method", "iterations", "wall_time_s", "spectral_abscissa", "max_pole", "multipliers",
+    "converged", "result", "message", "method", "iterations", "wall_time_s", "spectral_abscissa", "max_pole",
+    "multipliers",
     "cost_check", "moerder_calise", "paper",
     # written when the design is feasible (finite cost), as every one is here:
     "damping", "natural_frequencies", "compensator_poles", "sigma_min", "sigma_min_frequency", "gain_margin_db",

@@ -136,3 +136,4 @@ from ._ltr_derivatives import eigenvector_condition as eigenvector_condition
 from ._ltr_derivatives import shifted_factor as shifted_factor
 from ._active_set import face_point as face_point
 from ._active_set import reduce_to_face as reduce_to_face
+from ._solution import result_name as result_name

@@ -212,3 +212,11 @@ def run_result_name(stalled: bool, max_steps: bool, finite: bool = True) -> str:
 
 def as_float(x) -> float:
     return float(np.asarray(x))
+
+
+def result_name(result: RESULTS) -> str:
+    """The name of a `RESULTS` item ("successful", "not_stationary", ...), for reports and JSON."""
+    for name in RESULTS._name_to_item:
+        if bool(result == getattr(RESULTS, name)):
+            return name
+    raise ValueError(f"not a RESULTS item: {result!r}")

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from ..design import (
+    result_name,
     DEFAULT_STARTS,
     CompensatorStructure,
     closed_loop_plant_modes,
@@ -72,6 +73,7 @@ def compensator_entry(system, design, structure, *, mc=None) -> dict:
         cost=design.cost,
         grad_norm=design.grad_norm,
         converged=design.converged,
+        result=result_name(design.result),
         message=design.message,
         method=design.method,
         iterations=design.iterations,
