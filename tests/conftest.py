@@ -11,6 +11,23 @@ import numpy as np
 import pytest
 
 
+#: Test modules that share an expensive session fixture run in one xdist worker (the suite runs on two,
+#: ``-n 2 --dist loadgroup`` in pyproject.toml): the default designs, the paper_mu simulations. Every
+#: other module is a group of its own, so that its module-scoped fixtures are built once.
+SHARED_WORKER = {
+    "test_pins_design": "default_designs",
+    "test_active_set": "default_designs",
+    "test_pins_simulation": "paper_mu_runs",
+    "test_simulate": "paper_mu_runs",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        item.add_marker(pytest.mark.xdist_group(SHARED_WORKER.get(module, module)))
+
+
 @pytest.fixture(scope="session")
 def rng():
     return np.random.default_rng(20261213)
