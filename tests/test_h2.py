@@ -112,6 +112,25 @@ def test_plant_from_statespace_splits_inputs_and_outputs(he1):
 # --------------------------------------------------------------------------- cost and derivatives
 
 
+def test_lq_plant_cost_is_trace_P_X0(rng):
+    # The Moerder-Calise LQ cost trace(P X0), P from scipy's Lyapunov solver, is the squared H2 norm of
+    # Plant.from_lq at the same static gain.
+    n, m, r = 4, 2, 3
+    A = rng.normal(size=(n, n)) - 4 * np.eye(n)
+    B, C = rng.normal(size=(n, m)), rng.normal(size=(r, n))
+    Q = np.diag([1.0, 0.0, 2.0, 0.5])
+    R = np.array([[2.0, 0.3], [0.3, 1.0]])
+    X0 = np.outer([1.0, 2.0, 0.0, 1.0], [1.0, 2.0, 0.0, 1.0]) + 0.1 * np.eye(n)
+    K = 0.1 * rng.normal(size=(m, r))
+    Acl = A + B @ K @ C
+    P = scipy.linalg.solve_continuous_lyapunov(Acl.T, -(Q + C.T @ K.T @ R @ K @ C))
+    problem = h2_problem(jflex.Plant.from_lq(A, B, C, Q, R, X0), 0)
+    J = float(jflex.design.h2_cost(problem, jnp.asarray(-K)))
+    assert J == pytest.approx(float(np.trace(P @ X0)), rel=1e-11)
+    with pytest.raises(ValueError, match="R must be positive definite"):
+        jflex.Plant.from_lq(A, B, C, Q, np.zeros((m, m)), X0)
+
+
 def _random_plant(rng, nx=4, nw=2, nu=2, nz=3, ny=2):
     A = rng.normal(size=(nx, nx)) - 3.0 * np.eye(nx)
     return jflex.Plant(A=A, B1=rng.normal(size=(nx, nw)), B2=rng.normal(size=(nx, nu)), C1=rng.normal(size=(nz, nx)),

@@ -82,6 +82,48 @@ class Plant(eqx.Module):
                     n_y=self.C2.shape[0])
 
     @classmethod
+    def from_lq(cls, A, B, C, Q, R, X0, name: str = "") -> "Plant":
+        """The plant whose squared H2 norm is the LQ cost trace(P X0) of Moerder and Calise.
+
+        For u = K y, y = C x, the cost E[int x^T Q x + u^T R u dt] over initial states of covariance
+        X0 is trace(P X0) with (A + B K C)^T P + P (A + B K C) + Q + C^T K^T R K C = 0: the H2 norm
+        squared of B1 = X0^(1/2), C1 = [Q^(1/2); 0], D12 = [0; R^(1/2)], D21 = 0.
+
+        Arguments:
+            A, B, C: the plant (n, n), (n, m), (r, n).
+            Q: (n, n) symmetric positive semi-definite state weight.
+            R: (m, m) symmetric positive definite control weight.
+            X0: (n, n) symmetric positive semi-definite initial-state covariance.
+            name: a label.
+
+        Returns:
+            The `Plant`.
+
+        Raises:
+            ValueError: a weight that is not symmetric, or not positive (semi-)definite.
+        """
+        A = np.asarray(as_square("A", A))
+        B, C = np.asarray(as_matrix("B", B)), np.asarray(as_matrix("C", C))
+        n, m = B.shape
+
+        def root(label, M, size, definite):
+            M = np.asarray(as_square(label, M))
+            if M.shape != (size, size):
+                raise ValueError(f"Plant.from_lq: {label} must be ({size}, {size}), got {M.shape}")
+            if not np.allclose(M, M.T, rtol=1e-12, atol=1e-14 * max(1.0, np.abs(M).max())):
+                raise ValueError(f"Plant.from_lq: {label} must be symmetric")
+            w, V = np.linalg.eigh(0.5 * (M + M.T))
+            floor = -1e-12 * max(1.0, np.abs(w).max())
+            if (w <= 0).any() if definite else (w < floor).any():
+                raise ValueError(f"Plant.from_lq: {label} must be positive {'definite' if definite else 'semi-definite'}")
+            return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+
+        Qh, Rh, Xh = root("Q", Q, n, False), root("R", R, m, True), root("X0", X0, n, False)
+        C1 = np.vstack([Qh, np.zeros((m, n))])
+        D12 = np.vstack([np.zeros((n, m)), Rh])
+        return cls(A, Xh, B, C1, C, D12=D12, D21=np.zeros((C.shape[0], n)), name=name)
+
+    @classmethod
     def from_statespace(cls, sys, n_w: int, n_z: int, name: str = "") -> "Plant":
         """The plant of a python-control ``StateSpace`` with inputs (w, u) and outputs (z, y).
 
