@@ -2,7 +2,7 @@
 
 The layers, each importing only those before it: `jflex.validation` (argument
 checks), `jflex.model` and `jflex.linalg` (the base), `jflex.design`,
-`jflex.control`, `jflex.sim`, `jflex.batch`, `jflex.report`. The most used names
+`jflex.control`, `jflex.sim`, `jflex.batch` and `jflex.identification`, `jflex.report`. The most used names
 are re-exported here.
 
 Reproduces and extends Siciliano, Prasad and Calise, "Design of a Composite
@@ -17,6 +17,7 @@ _jax.config.update("jax_enable_x64", True)
 from . import batch as batch  # noqa: E402
 from . import control as control  # noqa: E402
 from . import design as design  # noqa: E402
+from . import identification as identification  # noqa: E402
 from . import linalg as linalg  # noqa: E402
 from . import model as model  # noqa: E402
 from . import report as report  # noqa: E402
@@ -40,6 +41,7 @@ from .control import ControlSignals as ControlSignals  # noqa: E402
 from .control import FastGain as FastGain  # noqa: E402
 from .control import ReferenceTrajectory as ReferenceTrajectory  # noqa: E402
 from .control import SlowControl as SlowControl  # noqa: E402
+from .control import TorqueReplay as TorqueReplay  # noqa: E402
 from .control import fast_design as fast_design  # noqa: E402
 from .control import fast_gain as fast_gain  # noqa: E402
 from .control import paper_controllers as paper_controllers  # noqa: E402
@@ -58,6 +60,11 @@ from .design import margins_from_sigma as margins_from_sigma  # noqa: E402
 from .design import perturbed_starts as perturbed_starts  # noqa: E402
 from .design import return_difference_sigma as return_difference_sigma  # noqa: E402
 from .design import stabilising_start as stabilising_start  # noqa: E402
+from .identification import IdentificationResult as IdentificationResult  # noqa: E402
+from .identification import MotionData as MotionData  # noqa: E402
+from .identification import PaperTargets as PaperTargets  # noqa: E402
+from .identification import identify as identify  # noqa: E402
+from .identification import paper_targets as paper_targets  # noqa: E402
 from .linalg import is_stable as is_stable  # noqa: E402
 from .linalg import lqr as lqr  # noqa: E402
 from .linalg import modal_damping as modal_damping  # noqa: E402
