@@ -11,7 +11,13 @@ import pytest
 from scipy.optimize import least_squares
 
 import jflex
-from jflex.identification import MotionData, PaperTargets, identify, paper_targets, simulated_motion
+from jflex.identification import (
+    MotionData,
+    PaperTargets,
+    identify,
+    paper_targets,
+    simulated_motion,
+)
 
 #: Every mass, inertia and rigidity of the arm (the lengths and gravity fixed).
 FREE_PAPER = ("link_masses", "hub2_mass", "payload_mass", "hub_inertias", "payload_inertia", "flexural_rigidities")
@@ -107,7 +113,7 @@ def test_paper_fit_jacobian_and_standard_errors_match_finite_differences(paper_f
     # The scaled Jacobian through the mode solver (implicit differentiation of the characteristic
     # equation's roots) against central differences of the numpy-side model in log parameters:
     # singular values to 1e-5 relative, standard errors sqrt(diag((J^T J)^-1)) to 1e-4.
-    P, half = _printed()
+    half = _printed()[1]
     base = paper_fit.params
     x = np.log(np.concatenate([np.asarray(getattr(base, f)).ravel() for f in FREE_PAPER]))
     h = 1e-5

@@ -115,10 +115,10 @@ def identification_markdown(section: dict) -> str:
     """report.md's part for the ``identification`` section (a table of the fit and the verdict)."""
     fit = section["fit"]
     lines = ["## Identification: the arm that explains the printed numbers", "",
-             f"Fit of every mass, inertia and EI (`jflex.identify`, Levenberg-Marquardt) to the 29 numbers "
+             (f"Fit of every mass, inertia and EI (`jflex.identify`, Levenberg-Marquardt) to the 29 numbers "
              f"Section 4 prints (H'22s, H'21s, mu, fast open-loop frequencies), each with half a unit of its "
              f"last digit as uncertainty. Converged: {fit['converged']} ({fit['steps']} steps); "
-             f"chi2 = {fit['chi2']:.3g} on {fit['dof']} degrees of freedom.", "",
+             f"chi2 = {fit['chi2']:.3g} on {fit['dof']} degrees of freedom."), "",
              "| parameter | stated | fitted | standard error |", "|---|---|---|---|"]
     for name in fit["free"]:
         lines.append(f"| {name} | {_fmt(fit['stated'][name])} | {_fmt(fit['fitted'][name])} | "
@@ -128,10 +128,10 @@ def identification_markdown(section: dict) -> str:
     lines += ["", f"- Every printed number explained to its rounding: {section['explains_every_printed_number']}"
                   + (f"; outside it: {outside}" if outside else "") + ".",
               f"- Worst entry: {fit['worst_entry']} at {fit['worst_residual_in_uncertainties']:.2f} half-units.",
-              f"- Singular values of the scaled Jacobian: {_fmt(fit['singular_values'])}; unidentifiable "
-              f"combinations: {fit['unidentifiable'] or 'none'}.",
-              f"- Without mu: unidentifiable {section['without_mu']['unidentifiable']} (the primed matrices "
-              f"depend on EI2 / EI1 only).",
-              f"- The fitted EI and link density would need, in aluminium, a section radius of gyration of "
-              f"{_fmt(section['link_radius_of_gyration_mm_if_aluminium'])} mm.", ""]
+              (f"- Singular values of the scaled Jacobian: {_fmt(fit['singular_values'])}; unidentifiable "
+              f"combinations: {fit['unidentifiable'] or 'none'}."),
+              (f"- Without mu: unidentifiable {section['without_mu']['unidentifiable']} (the primed matrices "
+              f"depend on EI2 / EI1 only)."),
+              (f"- The fitted EI and link density would need, in aluminium, a section radius of gyration of "
+              f"{_fmt(section['link_radius_of_gyration_mm_if_aluminium'])} mm."), ""]
     return "\n".join(lines)
