@@ -221,6 +221,21 @@ def test_motion_fit_reaches_the_noise(motion_fits):
         np.testing.assert_allclose(res.noise_std["q"], [Q_STD, Q_STD])
 
 
+def test_motion_fit_estimates_unstated_noise(motion_fits, start):
+    # The same record with no stated noise: identify estimates each channel's standard deviation
+    # from the residuals (truth 1e-4 rad and 1e-4 m; an RMS over 301 samples has a relative sd of
+    # 1 / sqrt(602) = 4 %, so within 15 %), and the fit, weighted by those, agrees with the fit
+    # with the stated noise to 0.2 standard errors.
+    data, stated = motion_fits[0]
+    unstated = MotionData(data.t, data.u, data.q, data.tip)
+    res = identify(start, unstated, free=FREE_MOTION)
+    assert res.converged and res.noise_estimated
+    np.testing.assert_allclose(np.concatenate([res.noise_std["q"], res.noise_std["tip"]]), 1e-4, rtol=0.15)
+    for name in FREE_MOTION:
+        diff = np.asarray(getattr(res.params, name)) - np.asarray(getattr(stated.params, name))
+        assert np.all(np.abs(diff) <= 0.2 * stated.standard_errors[name])
+
+
 def test_motion_without_excitation_is_reported_unidentifiable(start):
     # No torque: the arm stays at rest whatever its parameters, so the Jacobian is exactly zero,
     # every singular value 0 and every standard error infinite; identify says so.
