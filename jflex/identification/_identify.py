@@ -33,6 +33,7 @@ import dataclasses
 
 import diffrax as dfx
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -170,13 +171,37 @@ class _MotionResidual(eqx.Module):
         return jnp.where(result.success, r, jnp.nan)
 
 
+def _value_and_jacobian(residual, y):
+    """r(y) and dr/dy (forward mode, one column per parameter), the model traced once."""
+    J, r = jax.jacfwd(lambda y_: (residual(y_), residual(y_)), has_aux=True)(y)
+    return r, J
+
+
+@eqx.filter_custom_jvp
+def _residual_with_jacobian(y, residual):
+    return residual(y)
+
+
+@_residual_with_jacobian.def_jvp
+def _residual_with_jacobian_jvp(primals, tangents):
+    # The solver linearises the residual at every step and materialises the linear map
+    # column by column; computing the Jacobian here, once, by jacfwd makes that map a
+    # matrix product, so the compiled program holds the model (and its simulation) once.
+    y, residual = primals
+    ty = tangents[0]
+    r, J = _value_and_jacobian(residual, y)
+    if ty is None:
+        return r, None
+    return r, jnp.tensordot(J, ty, axes=1)
+
+
 @eqx.filter_jit
 def _fit(residual, y0, rtol, atol, max_steps):
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    sol = optx.least_squares(residual, solver, y0, max_steps=max_steps, throw=False)
-    # The solver's state holds the residual at its current iterate and the model's
-    # linearisation there (forward mode): the Jacobian at the fit without tracing
-    # the model again.
+    sol = optx.least_squares(lambda y, args: _residual_with_jacobian(y, args), solver, y0, args=residual,
+                             max_steps=max_steps, throw=False)
+    # The solver's state holds the residual at its current iterate and the linear map
+    # there (J times a vector): the Jacobian at the fit without tracing the model again.
     info = sol.state.f_info
     J = info.jac.as_matrix().reshape(info.residual.size, y0.size)
     return sol.value, sol.result, sol.stats["num_steps"], info.residual, J
