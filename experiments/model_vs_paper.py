@@ -26,7 +26,6 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.optimize import least_squares
 
 import jflex
 from jflex import paper
@@ -247,18 +246,6 @@ def matrix_md(A, rows_, cols_):
     return out
 
 
-def parameter_fit(names, x0, make):
-    """Least-squares fit of some ArmParams fields to the 24 log-magnitudes of H'22s, H'21s."""
-
-    def resid(logx):
-        p = make(dict(zip(names, np.exp(logx))))
-        A, B, _ = library_primed(p)
-        return np.concatenate([np.log(np.abs(A / P22)).ravel(), np.log(np.abs(B / P21)).ravel()])
-
-    sol = least_squares(resid, np.log(x0), x_scale=1.0, diff_step=1e-6, max_nfev=200)
-    return dict(zip(names, np.exp(sol.x))), sol
-
-
 def main():
     base = jflex.ArmParams()
     labels = ["d11", "d12", "d21", "d22"]
@@ -362,31 +349,34 @@ def main():
     for mh in [0.2, 0.5, 0.8, 0.9, 0.95, 1.0, 1.05, 1.1, 1.2, 1.5]:
         s = score(*library_primed(base.replace(hub2_mass=mh)))
         print(f"| {mh} | {s['e22']:.4f} | {s['e21']:.4f} | {s['signs']} | {', '.join(f'{v:.2f}' for v in s['freq'])} | {s['mu']:.4f} |")
-    # Below m_h2 ~ 0.7 the entry H'21s[d21, u2] has the opposite sign (log|ratio| is
-    # singular where it crosses zero), so the fits start beyond the crossing.
-    fit1, sol1 = parameter_fit(["hub2_mass"], [0.8], lambda d: base.replace(**d))
-    print(f"\n- one-parameter fit (from 0.8 kg): m_h2 = {fit1['hub2_mass']:.4f} kg, RMS log residual over the 24 entries {np.sqrt(np.mean(sol1.fun**2)):.4f}")
+    # Below m_h2 ~ 0.7 the entry H'21s[d21, u2] has the opposite sign, so the fits start beyond the crossing.
+    # The fits are jflex.identify's (Levenberg-Marquardt through the model) on the 24 printed
+    # entries, residuals in units of half a unit of each entry's last printed digit; scored here
+    # by the RMS log residual of the table above.
+    primed = jflex.paper_targets(("H22p", "H21p"))
 
-    def make7(d):
-        return base.replace(
-            link_masses=(d["m1"], d["m2"]),
-            hub2_mass=d["mh2"],
-            payload_mass=d["mp"],
-            hub_inertias=(d["Jh1"], d["Jh2"]),
-            payload_inertia=d["Jp"],
-        )
+    def rms_log(p):
+        A, B, _ = library_primed(p)
+        return float(np.sqrt(np.mean(np.concatenate([np.log(np.abs(A / P22)).ravel(), np.log(np.abs(B / P21)).ravel()]) ** 2)))
 
-    names = ["m1", "m2", "mh2", "mp", "Jh1", "Jh2", "Jp"]
-    fit7, sol7 = parameter_fit(names, [0.2, 0.2, 0.8, 0.1, 0.1, 0.1, 0.0005], make7)
-    print(f"- seven-parameter fit (masses and inertias, from the stated values with m_h2 = 0.8): "
-          + ", ".join(f"{k} = {v:.4g}" for k, v in fit7.items())
-          + f"; RMS log residual {np.sqrt(np.mean(sol7.fun**2)):.4f}")
-    try:
-        J = sol7.jac
-        sv = np.linalg.svd(J, compute_uv=False)
-        print(f"  (singular values of the fit's Jacobian: {sv.round(4)}; a small one marks a direction the matrices do not fix)")
-    except Exception:
-        pass
+    start = base.replace(hub2_mass=0.8)
+    res1 = jflex.identify(start, primed, free=("hub2_mass",))
+    print(f"\n- one-parameter fit (`jflex.identify`, from 0.8 kg): m_h2 = {float(res1.params.hub2_mass):.4f} "
+          f"+- {float(res1.standard_errors['hub2_mass']):.4f} kg, RMS log residual over the 24 entries "
+          f"{rms_log(res1.params):.4f}, worst entry {np.abs(res1.residuals).max():.1f} half-units (converged: {res1.converged})")
+    free7 = ("link_masses", "hub2_mass", "payload_mass", "hub_inertias", "payload_inertia")
+    res7 = jflex.identify(start, primed, free=free7)
+    q = res7.params
+    fit7 = {"m1": q.link_masses[0], "m2": q.link_masses[1], "mh2": q.hub2_mass, "mp": q.payload_mass,
+            "Jh1": q.hub_inertias[0], "Jh2": q.hub_inertias[1], "Jp": q.payload_inertia}
+    print("- seven-parameter fit (`jflex.identify`, masses and inertias, from the stated values with m_h2 = 0.8): "
+          + ", ".join(f"{k} = {float(v):.4g}" for k, v in fit7.items())
+          + f"; RMS log residual {rms_log(q):.4f}; chi2 {res7.chi2:.3g} on {res7.dof} degrees of freedom; "
+          f"worst entry {res7.residual_labels[int(np.argmax(np.abs(res7.residuals)))]} at "
+          f"{np.abs(res7.residuals).max():.2f} half-units (converged: {res7.converged})")
+    print(f"  (singular values of the scaled Jacobian: {np.round(res7.singular_values, 2)}; relative standard "
+          f"errors {', '.join(f'{k} {np.round(v, 4)}' for k, v in res7.relative_standard_errors.items())}; "
+          "with EI and mu as well, see experiments/identification.py and docs/identification.md)")
     best_p = base.replace(hub2_mass=1.0)
     dJ = paper.LINK_INERTIA - float(best_p.link_inertias[0])
     equiv = best_p.replace(hub_inertias=(paper.HUB_INERTIA + dJ, paper.HUB_INERTIA + dJ))
