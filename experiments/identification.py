@@ -72,7 +72,7 @@ def motion_markdown() -> str:
     zs = np.array(zs)
     lines += ["", f"Over {len(SEEDS)} seeds x 4 parameters: |z| <= 1 for {np.mean(np.abs(zs) <= 1):.0%}, "
                   f"<= 2 for {np.mean(np.abs(zs) <= 2):.0%} (normal: 68 %, 95 %); RMS z = {np.sqrt(np.mean(zs**2)):.2f}; "
-                  f"max |z| = {np.abs(zs).max():.2f}. (The first fit includes the compilation.)", ""]
+                  f"max |z| = {np.abs(zs).max():.2f}. (The first fit includes the compilation; times in s on a shared 2-core machine.)", ""]
     lines += ["### Excitations that do not determine the parameters", "",
               "| record | converged | relative SE (EI1, EI2, m_p, m_h2) | singular values | unidentifiable combinations |",
               "|---|---|---|---|---|"]
