@@ -57,6 +57,7 @@ from jflex.report import write_csv
 
 MARGIN = 1e-3
 TOL = 1e-3  # "finds the lowest value": J_method <= best (1 + TOL), on the H2 norm
+ZERO_H2 = 1e-6  # H2 norms below this count as zero (plants where the H2 norm can be driven to 0, e.g. AC1)
 METHODS = ("jflex", "jflex_mu2", "mc", "bfgs", "lbfgsb")
 LABELS = {"jflex": "jflex h2_design (default)", "jflex_mu2": "jflex h2_design, mu0 1e-2",
           "mc": "jflex Moerder-Calise iteration (D21 = 0)", "bfgs": "scipy BFGS (reference)",
@@ -261,11 +262,13 @@ def run_problem(name, order, *, method_limit, hard_limit, quick):
     row.update(n_theta=problem.n_parameters, d21_zero=bool(np.all(P["D21_aug"] == 0)))
     signal.signal(signal.SIGALRM, lambda *a: (_ for _ in ()).throw(_Timeout()))
     signal.alarm(int(hard_limit))
+    results = {}
     try:
-        return _run_methods(plant, problem, P, order, row, method_limit, quick)
+        return _run_methods(plant, problem, P, order, row, method_limit, quick, results)
     except _Timeout:
-        row.update(status=f"timeout ({hard_limit:.0f} s)")
-        return row
+        # keep what finished; the status names the method that ran out of time
+        row.update(status=f"timeout ({hard_limit:.0f} s) in {row.get('stage', '?')}")
+        return _finish(row, {m: results.get(m) for m in METHODS}) if results.get("jflex") else row
     except Exception as exc:  # one failing plant must not end the run: the row says what failed
         row.update(status=f"error: {type(exc).__name__}", note=str(exc)[:300])
         return row
@@ -273,14 +276,15 @@ def run_problem(name, order, *, method_limit, hard_limit, quick):
         signal.alarm(0)
 
 
-def _run_methods(plant, problem, P, order, row, method_limit, quick):
+def _run_methods(plant, problem, P, order, row, method_limit, quick, results):
+    row["stage"] = "jflex h2_design (first call: compile + run)"
     t = time.perf_counter()
     first = jflex.h2_design(plant, order, margin=MARGIN)
     first_s = time.perf_counter() - t
+    row["stage"] = "jflex h2_design (second call)"
     d = jflex.h2_design(plant, order, margin=MARGIN)
     row.update(compile_s=max(first_s - d.wall_time_s, 0.0), jflex_converged=bool(d.converged),
                jflex_kkt_own=d.kkt, jflex_message=d.message)
-    results = {}
 
     def jflex_result(des):
         runs = des.stats.get("runs", [])
@@ -296,6 +300,7 @@ def _run_methods(plant, problem, P, order, row, method_limit, quick):
         for m in METHODS[1:]:
             results[m] = None
         return _finish(row, results)
+    row["stage"] = LABELS["jflex_mu2"]
     results["jflex_mu2"] = jflex_result(jflex.h2_design(plant, order, margin=MARGIN, solver=BarrierNewton(mu0=1e-2)))
 
     t = time.perf_counter()
@@ -303,6 +308,7 @@ def _run_methods(plant, problem, P, order, row, method_limit, quick):
     starts_s = time.perf_counter() - t
     row["starts_s"] = starts_s
     for m in ("mc", "bfgs", "lbfgsb"):
+        row["stage"] = LABELS[m]
         if m == "mc" and not row["d21_zero"]:
             results[m] = None
             continue
@@ -387,14 +393,29 @@ def solved(r, m):
     if r.get(f"{m}_h2", "") == "":
         return None
     best = num(r["best_h2"])
-    return h2, bool(np.isfinite(h2) and h2 <= best * (1 + TOL))
+    return h2, bool(np.isfinite(h2) and (h2 <= best * (1 + TOL) or (best <= ZERO_H2 and h2 <= ZERO_H2)))
+
+
+def time_to_best(r, m):
+    """The method's time to the best value: its recorded time, or (where only the zero floor makes it reach the
+    best) its run time, an upper bound; inf where it does not reach it."""
+    s = solved(r, m)
+    if s is None or not s[1]:
+        return np.inf
+    t = num(r.get(f"{m}_t_best_s"))
+    return t if np.isfinite(t) else num(r[f"{m}_run_s"])
+
+
+def compared_rows(rows):
+    """The rows compared: free parameters and a finite value found by some method."""
+    return [r for r in rows if r["status"] == "ok" and np.isfinite(num(r["best_h2"]))]
 
 
 def summary(rows):
-    compared = [r for r in rows if r["status"] == "ok"]
+    compared = compared_rows(rows)
     lines = ["| method | problems run | stabilised | finds the lowest (1e-3 rel.) | KKT <= 1e-6 | total run (s) "
-             "| median run (s) | reaches scipy BFGS's value | median speed-up to it vs scipy BFGS "
-             "| >= 10x faster to it |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| median run (s) | median run-time ratio scipy BFGS / method | reaches scipy BFGS's value "
+             "| median speed-up to it vs scipy BFGS | >= 10x faster to it |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in METHODS:
         rs = [r for r in compared if solved(r, m) is not None]
         if not rs:
@@ -411,13 +432,18 @@ def summary(rows):
         reach = sum(np.isfinite(num(r[f"{m}_t_ref_s"])) for r in rs)
         med = f"{np.median(speed):.1f}x" if speed and m != "bfgs" else "-"
         fast = f"{sum(s >= 10 for s in speed)}/{len(speed)}" if speed and m != "bfgs" else "-"
+        ratio = [num(r["bfgs_run_s"]) / num(r[f"{m}_run_s"]) for r in rs if num(r[f"{m}_run_s"]) > 0]
+        ratio = f"{np.median(ratio):.2g}x" if ratio and m != "bfgs" else "-"
         lines.append(f"| {LABELS[m]} | {len(rs)} | {stab} | {lowest}/{len(rs)} ({lowest / len(rs):.0%}) | {kk} | "
-                     f"{runs.sum():.1f} | {np.median(runs):.3g} | {reach}/{len(rs)} | {med} | {fast} |")
+                     f"{runs.sum():.1f} | {np.median(runs):.3g} | {ratio} | {reach}/{len(rs)} | {med} | {fast} |")
     comp = sum(num(r["compile_s"]) for r in rows if np.isfinite(num(r.get("compile_s"))))
     excluded = [f"{r['plant']} (k={r['order']})" for r in rows if r["status"].startswith("excluded")]
     fixed = [f"{r['plant']} (k={r['order']})" for r in rows if r["status"].startswith("no free")]
     other = [f"{r['plant']} (k={r['order']}): {r['status']}" for r in rows
              if r["status"] != "ok" and not r["status"].startswith(("excluded", "no free"))]
+    unstab = [f"{r['plant']} (k={r['order']})" for r in rows if r["status"] == "ok" and not np.isfinite(num(r["best_h2"]))]
+    fixed_unstab = [f"{r['plant']} (k={r['order']})" for r in rows
+                    if r["status"].startswith("no free") and not np.isfinite(num(r["jflex_h2"]))]
     notes = [f"Problems compared: {len(compared)} (plant, order) pairs with free parameters "
              f"({sum(r['order'] == '0' for r in compared)} static, {sum(r['order'] == '1' for r in compared)} "
              f"first order). jflex compile time, total over the problems: {comp:.0f} s (once per plant shape; "
@@ -425,8 +451,18 @@ def summary(rows):
              "Excluded, infinite H2 (D11 + D12 D_K D21 = 0 unsolvable): " + (", ".join(excluded) or "none") + ".",
              "No free parameter (the one controller evaluated, not compared): " + (", ".join(fixed) or "none") + ".",
              ]
+    notes.append("No start stabilised (h2_starts: shift continuation from the 3 seeded starts; every method starts "
+                 "there, so none has a value; not in the counts): " + (", ".join(unstab) or "none") + ".")
+    if fixed_unstab:
+        notes.append("Of the no-free-parameter problems, the one controller does not meet the margin (inf): "
+                     + ", ".join(fixed_unstab) + ".")
     if other:
         notes.append("Not finished: " + "; ".join(other) + ".")
+    misses = [f"{r['plant']} k={r['order']}: jflex {num(r['jflex_h2']):.6g} vs best {num(r['best_h2']):.6g} ("
+              + ", ".join(LABELS[m] for m in METHODS if solved(r, m) is not None and solved(r, m)[1]) + ")"
+              for r in compared if not solved(r, "jflex")[1]]
+    notes.append("jflex h2_design (default) above the lowest value: " + ("; ".join(misses) or "none") + ".")
+    notes.append(f"H2 norms below {ZERO_H2:g} count as 0 (the lowest value where the norm can be driven to 0).")
     notes.append("Times in seconds on one CPU thread. jflex run time = the second identical h2_design call "
                  "(stabilisation of the starts included); its time to a value is its whole run time (an upper "
                  "bound). The references' times include h2_starts (the stabilisation they are given) and come "
@@ -460,14 +496,14 @@ def profile(rows, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    compared = [r for r in rows if r["status"] == "ok"]
+    compared = compared_rows(rows)
     if not compared:
         return
     times = {m: [] for m in METHODS}
     for r in compared:
-        t = {m: num(r.get(f"{m}_t_best_s")) for m in METHODS}
+        t = {m: time_to_best(r, m) for m in METHODS}
         ran = [m for m in METHODS if r.get(f"{m}_h2", "") != ""]
-        tmin = np.nanmin([t[m] for m in ran]) if any(np.isfinite(t[m]) for m in ran) else np.nan
+        tmin = min(t[m] for m in ran) if any(np.isfinite(t[m]) for m in ran) else np.nan
         for m in ran:
             times[m].append(t[m] / tmin if np.isfinite(t[m]) and tmin > 0 else np.inf)
     fig, ax = plt.subplots(figsize=(7, 4.2))
