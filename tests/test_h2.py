@@ -279,6 +279,15 @@ def test_no_stabilising_static_gain_is_reported():
     assert d.h2_norm == np.inf and "no stabilising controller" in d.message
 
 
+def test_zero_h2_norm_is_a_global_minimum():
+    # NN10 has B1 = 0: J = 0 for every stabilising controller, so the first stabilised start is optimal
+    # (reported as converged with H2 norm 0, not as "no stabilising controller").
+    plant = jflex.compleib.load("NN10")
+    assert np.max(np.abs(np.asarray(plant.B1))) == 0.0
+    d = jflex.h2_design(plant, 0, starts=1)
+    assert d.converged and d.h2_norm == 0.0 and d.spectral_abscissa <= -MARGIN, d.message
+
+
 def test_bad_arguments_are_refused(he1):
     with pytest.raises(ValueError, match="margin"):
         jflex.h2_design(he1, 0, margin=-1.0)

@@ -563,6 +563,13 @@ def h2_design(
         record = dict(stabilised=bool(ok))
         if ok:
             J0 = sum(float(h2_cost(p, p.gain(theta), check=False)) for p in problems)
+            if J0 == 0.0:
+                # N N^T = 0 (the disturbance does not enter the loop): J = 0 for every stabilising
+                # controller, so this start is a global minimum.
+                record.update(cost=0.0, iterations=0)
+                runs.append(record)
+                best = (0.0, theta)
+                break
             mu0 = solver.mu0 * J0
             st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
                                       jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()))
@@ -665,8 +672,15 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
         for name, fn, value in constraints.near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
             gc = np.asarray(p.basis.T @ jax.grad(fn)(G).ravel())
             active.append((f"{name}" if len(problems) == 1 else f"{name}[{len(active)}]", gc, value))
-    kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
-    trustworthy = J > 0 and abs(J_sign - J) <= 1e-6 * J
+    if J == 0.0 and J_sign == 0.0:
+        # J >= 0 everywhere: a stabilising point with J = 0 is a global minimum (the relative KKT measure is
+        # undefined there; it is reported as 0).
+        kkt = dict(kkt=0.0, stationarity=0.0, complementarity=0.0, multipliers={})
+        stats = dict(stats, note="J = 0: the disturbance does not reach z in closed loop (a global minimum)")
+        trustworthy = True
+    else:
+        kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
+        trustworthy = J > 0 and abs(J_sign - J) <= 1e-6 * J
     converged = trustworthy and kkt["kkt"] <= tol
     result = (RESULTS.successful if converged else RESULTS.untrustworthy_cost if not trustworthy
               else RESULTS.not_stationary)
