@@ -2,7 +2,7 @@
 
 The layers, each importing only those before it: `jflex.validation` (argument
 checks), `jflex.model` and `jflex.linalg` (the base), `jflex.design`,
-`jflex.control`, `jflex.sim`, `jflex.batch`, `jflex.report`. The most used names
+`jflex.control`, `jflex.sim`, `jflex.batch` and `jflex.tuning`, `jflex.report`. The most used names
 are re-exported here.
 
 Reproduces and extends Siciliano, Prasad and Calise, "Design of a Composite
@@ -21,6 +21,7 @@ from . import linalg as linalg  # noqa: E402
 from . import model as model  # noqa: E402
 from . import report as report  # noqa: E402
 from . import sim as sim  # noqa: E402
+from . import tuning as tuning  # noqa: E402
 from . import validation as validation  # noqa: E402
 from .model import paper as paper  # noqa: E402  (the printed numbers, for reference)
 
@@ -93,3 +94,6 @@ from .sim import SimulationResult as SimulationResult  # noqa: E402
 from .sim import linearised_loop as linearised_loop  # noqa: E402
 from .sim import simulate as simulate  # noqa: E402
 from .sim import simulation_metrics as simulation_metrics  # noqa: E402
+from .tuning import Scenario as Scenario  # noqa: E402
+from .tuning import TuningResult as TuningResult  # noqa: E402
+from .tuning import tune as tune  # noqa: E402

@@ -3,7 +3,7 @@
 The order (each layer may import only the layers before it; model and linalg are
 both the base above validation and do not import each other):
 
-    validation -> {model, linalg} -> design -> control -> sim -> batch -> report
+    validation -> {model, linalg} -> design -> control -> sim -> {batch, tuning} -> report
 """
 
 import ast
@@ -12,7 +12,7 @@ import pathlib
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "jflex"
-RANK = {"validation": 0, "model": 1, "linalg": 1, "design": 2, "control": 3, "sim": 4, "batch": 5, "report": 6}
+RANK = {"validation": 0, "model": 1, "linalg": 1, "design": 2, "control": 3, "sim": 4, "batch": 5, "tuning": 5, "report": 6}
 
 
 def _imports(path: pathlib.Path):

@@ -385,6 +385,38 @@ def _loop_matrices(model, law, t, x, w, dt):
     return A_closed, sampled, residual
 
 
+def loop_matrices(
+    params: ArmParams | ArmModel,
+    controller: AbstractController,
+    dt_control: float,
+    t,
+    theta,
+):
+    """The closed loop linearised at rest at ``theta`` (continuous time and sampled at dt), traceable.
+
+    The matrices of `linearised_loop` as JAX arrays: the state (theta,
+    theta_dot, w) at rest at the configuration ``theta``, compensator state 0,
+    at time t; usable under jit, vmap and grad (e.g. for a stability
+    constraint on the controller's gains, `jflex.tune`).
+
+    Arguments:
+        params: the plant.
+        controller: the controller.
+        dt_control: sampling period h of the sampled-data loop, s (static).
+        t: time of the linearisation, s.
+        theta: (6,) the configuration.
+
+    Returns:
+        (A_closed, sampled, residual): the continuous closed-loop matrix, the
+        sampled-data (ZOH) loop matrix, and |closed-loop vector field| at the
+        point (zero for an equilibrium).
+    """
+    model = arm_model(params)
+    law = controller.discretise(model, dt_control)
+    x = jnp.concatenate([jnp.asarray(theta, dtype=jnp.float64), jnp.zeros(N_COORDINATES)])
+    return _loop_matrices(model, law, jnp.asarray(t, dtype=jnp.float64), x, law.init_state(model), float(dt_control))
+
+
 def linearised_loop(
     params: ArmParams | ArmModel,
     controller: AbstractController,
