@@ -25,3 +25,10 @@ from ._sweep_report import read_sweep_csv as read_sweep_csv
 from ._sweep_report import summarise_sweep as summarise_sweep
 from ._sweep_report import sweep_command as sweep_command
 from ._sweep_report import write_sweep_csv as write_sweep_csv
+from ._tune_report import held_out_scenarios as held_out_scenarios
+from ._tune_report import scipy_loop_simulation as scipy_loop_simulation
+from ._tune_report import scipy_reference as scipy_reference
+from ._tune_report import training_scenarios as training_scenarios
+from ._tune_report import tune_arm as tune_arm
+from ._tune_report import tuning_markdown as tuning_markdown
+from ._tune_report import tuning_section as tuning_section

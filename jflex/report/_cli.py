@@ -1,4 +1,4 @@
-"""The ``jflex`` command line: ``jflex reproduce --out DIR`` (the main job), ``jflex sweep --out DIR``."""
+"""The ``jflex`` command line: ``jflex reproduce --out DIR`` (the main job), ``jflex tune --out DIR``, ``jflex sweep --out DIR``."""
 
 from __future__ import annotations
 
@@ -55,12 +55,45 @@ def _reproduce(args) -> int:
 
     print("jflex reproduce: closed-loop simulations (Section 4, Fig. 3-8) ...", flush=True)
     t0 = time.perf_counter()
+    # with --tune the simulation and tuning sections share the fast designs (computed once here)
+    designs = _sim_report.default_designs(quick=args.quick) if args.tune else None
     sections["simulation"] = _sim_report.simulation_section(
-        args.out, quick=args.quick, progress=not args.no_progress
+        args.out, quick=args.quick, progress=not args.no_progress, designs=designs
     )
     parts.append(_sim_report.simulation_markdown(sections["simulation"]))
     print(f"  done in {time.perf_counter() - t0:.1f} s", flush=True)
 
+    if args.tune:
+        _tuning_sections(args, sections, parts, designs)
+
+    sections["wall_time_s"] = time.perf_counter() - start
+    json_path, md_path = _report.write_report(args.out, sections, parts)
+    print(f"wrote {json_path} and {md_path} in {sections['wall_time_s']:.1f} s")
+    return 0
+
+
+def _tuning_sections(args, sections: dict, parts: list[str], designs=None) -> None:
+    """The issue's identification and tuning sections of report.json (``jflex tune``, ``jflex reproduce --tune``)."""
+    from . import _tune_report
+
+    # identification (section 1 of the issue): sections["identification"] = identification_section(...) goes here
+    print("jflex tune: tuning the fast gains through the simulation ...", flush=True)
+    t0 = time.perf_counter()
+    sections["tuning"] = _tune_report.tuning_section(
+        args.out, quick=args.quick, progress=not args.no_progress, designs=designs, scipy=getattr(args, "scipy", False)
+    )
+    parts.append(_tune_report.tuning_markdown(sections["tuning"]))
+    print(f"  done in {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+def _tune(args) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from . import _model_report as _report
+
+    start = time.perf_counter()
+    sections: dict = {}
+    parts: list[str] = []
+    _tuning_sections(args, sections, parts)
     sections["wall_time_s"] = time.perf_counter() - start
     json_path, md_path = _report.write_report(args.out, sections, parts)
     print(f"wrote {json_path} and {md_path} in {sections['wall_time_s']:.1f} s")
@@ -85,7 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     rep.add_argument("--out", required=True, help="output folder")
     rep.add_argument("--quick", action="store_true", help="reduced run for smoke use")
     rep.add_argument("--no-progress", action="store_true", help="no progress bars")
+    rep.add_argument("--tune", action="store_true", help="also tune the fast gains through the simulation "
+                     "(the report's tuning section; minutes)")
     rep.set_defaults(func=_reproduce)
+    tu = sub.add_parser("tune", help="tune the fast gains through the simulation: report.json (tuning), figures")
+    tu.add_argument("--out", required=True, help="output folder")
+    tu.add_argument("--quick", action="store_true", help="reduced run for smoke use")
+    tu.add_argument("--scipy", action="store_true", help="also time scipy L-BFGS-B with finite differences "
+                    "over a scipy-integrated loop on a short problem (minutes; needs scipy)")
+    tu.add_argument("--no-progress", action="store_true", help="no progress bars")
+    tu.set_defaults(func=_tune)
     sw = sub.add_parser("sweep", help="robustness sweep of the q2 = 0 fast designs over q2 in [-pi, pi]")
     sw.add_argument("--out", required=True, help="output folder (sweep_q2.csv, plots; reruns resume)")
     sw.add_argument("--n-q2", type=int, default=361, help="number of q2 values (odd, so that q2 = 0 is one)")
