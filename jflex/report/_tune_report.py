@@ -37,7 +37,7 @@ from ..tuning import (
 )
 
 #: The iteration budgets of `tuning_section` (L-BFGS iterations), full and quick.
-ITERATIONS = {"paper_mu": 15, "stated": 15}
+ITERATIONS = {"paper_mu": 10, "stated": 10}
 QUICK_ITERATIONS = {"paper_mu": 3, "stated": 2}
 #: Duration of the faster tuning manoeuvre (the simulation section's fast manoeuvre), s.
 FAST_T = 1.0
