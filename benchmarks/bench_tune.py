@@ -17,12 +17,9 @@ tip_error cost of `jflex.tune` (one fixed Merson step per 1 ms interval).
   RK45, rtol 1e-9, one call per interval, jflex's jitted right-hand side and
   controller sample), timed on the first ``--scipy-seconds`` and extrapolated
   linearly to 8 s; one forward-difference gradient is (24 + 1) such runs.
-- to the same cost: `jflex.report.scipy_reference` on a short problem (one
-  manoeuvre, T = 0.5 s, 1 s run): scipy L-BFGS-B with finite differences for
-  ``--scipy-iterations`` iterations against jflex's L-BFGS until it reaches
-  scipy's F, in the same run.
+- to the same cost: experiments/tune_paper.py (`jflex.report.scipy_reference`).
 
-Usage: python benchmarks/bench_tune.py [--repeats 2] [--scipy-seconds 0.5] [--scipy-iterations 2]
+Usage: python benchmarks/bench_tune.py [--repeats 2] [--scipy-seconds 0.5]
 Writes benchmarks/results/bench_tune.csv and .md.
 """
 
@@ -40,8 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jflex  # noqa: E402
-from jflex.model import paper  # noqa: E402
-from jflex.report import scipy_loop_simulation, scipy_reference, write_csv  # noqa: E402
+from jflex.report import scipy_loop_simulation, write_csv  # noqa: E402
 from jflex.tuning import (  # noqa: E402
     CostSettings,
     Scenario,
@@ -82,7 +78,6 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--scipy-seconds", type=float, default=0.5)
-    parser.add_argument("--scipy-iterations", type=int, default=2)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = parser.parse_args(argv)
 
@@ -141,21 +136,6 @@ def main(argv=None):
                      temp_MB="", note=f"({n_par} + 1) forward runs (extrapolated); {scipy_fd / r_g:.0f}x jflex's gradient"))
     rows.append(dict(case="scipy finite-difference gradient, 16 scenarios", compile_s="", run_s=f"{16 * scipy_fd:.0f}",
                      temp_MB="", note=f"16 x the above (extrapolated); {16 * scipy_fd / r_v:.0f}x jflex's vmapped gradient"))
-
-    same = scipy_reference(params, controller, [Scenario(paper.MANOEUVRE_Q0, paper.MANOEUVRE_QF, 0.5, 1.0)],
-                           scipy_iterations=args.scipy_iterations, jflex_iterations=10)
-    print(f"to the same F (short problem): scipy {same['scipy']['wall_time_s']:.1f} s "
-          f"({same['scipy']['evaluations']} evaluations, F {same['F_start']:.4f} -> {same['scipy']['F_final']:.4f}); "
-          f"jflex {same['jflex']['time_to_scipy_F_s']:.2f} s (+ {same['jflex']['compile_and_first_gradient_s']:.1f} s "
-          f"compile and first gradient), ratio {same['time_ratio_to_same_F']}", flush=True)
-    rows.append(dict(case=f"to scipy's F after {same['scipy']['iterations']} L-BFGS-B iterations: scipy FD",
-                     compile_s="", run_s=f"{same['scipy']['wall_time_s']:.1f}", temp_MB="",
-                     note=f"short problem (1000 intervals), {same['scipy']['evaluations']} evaluations, measured"))
-    ratio = same["time_ratio_to_same_F"]
-    rows.append(dict(case="to the same F: jflex L-BFGS", compile_s=f"{same['jflex']['compile_and_first_gradient_s']:.1f}",
-                     run_s=f"{same['jflex']['time_to_scipy_F_s']:.2f}", temp_MB="",
-                     note=(f"{ratio:.1f}x faster than scipy ({same['time_ratio_to_same_F_with_compile']:.1f}x with "
-                           "compile), measured") if ratio else "did not reach scipy's F"))
 
     os.makedirs(args.out, exist_ok=True)
     write_csv(os.path.join(args.out, "bench_tune.csv"), rows)

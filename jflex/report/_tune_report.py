@@ -101,7 +101,7 @@ def _gains(controller) -> dict:
 
 
 def tune_arm(params: ArmParams, controller0, train, held_out: dict, iterations: int, progress: bool, label: str,
-             keep_runs: bool = False) -> tuple[dict, dict]:
+             keep_runs: bool = False, optimiser: str = "lbfgs"):
     """Tune on one arm and recompute every tip number with the reference solver.
 
     Returns:
@@ -120,7 +120,7 @@ def tune_arm(params: ArmParams, controller0, train, held_out: dict, iterations: 
             bar.set_postfix(F=f"{F:.4g}", grad=f"{g:.2g}")
 
     result = tune(params, controller0, train, held_out=list(held_out.values()), iterations=iterations,
-                  callback=callback)
+                  callback=callback, optimiser=optimiser)
     wall = time.perf_counter() - t0
     if bar is not None:
         bar.close()
@@ -250,43 +250,53 @@ def scipy_objective(params: ArmParams, controller0, scenarios, settings: CostSet
     return F
 
 
-def scipy_reference(params: ArmParams, controller0, scenarios, *, scipy_iterations: int = 2,
-                    jflex_iterations: int = 10, fd_step: float = 1e-6, settings: CostSettings | None = None) -> dict:
+def scipy_reference(params: ArmParams, controller0, scenarios, *, scipy_iterations: int = 0,
+                    jflex_iterations: int = 10, fd_step: float = 1e-6, settings: CostSettings | None = None,
+                    optimiser: str = "lbfgs") -> dict:
     """jflex's tuning against scipy L-BFGS-B with finite differences over the scipy loop, to the same cost.
 
-    Both minimise the same F from delta = 0. scipy runs ``scipy_iterations``
-    L-BFGS-B iterations (forward differences, step ``fd_step`` in delta: the
-    default 1e-8 drowns in the adaptive solver's noise); jflex runs L-BFGS
-    (`jflex.tune`) until its F is at or below scipy's final F, or for
-    ``jflex_iterations``. Timed in the same process, one after the other.
+    Both minimise the same F from delta = 0. jflex runs L-BFGS (`jflex.tune`) for
+    ``jflex_iterations``. scipy: one evaluation of F over the scipy loop is timed
+    in the same run; with ``scipy_iterations`` > 0, scipy L-BFGS-B (forward
+    differences, step ``fd_step`` in delta: the default 1e-8 drowns in the
+    adaptive solver's noise) also runs that many iterations and jflex's time to
+    scipy's final F is measured. With ``scipy_iterations`` = 0 (the default: on
+    2 shared cores one scipy iteration of the 24-parameter problem takes tens of
+    minutes) scipy's time to jflex's final F is *estimated* as
+    (jflex's F-and-gradient evaluations) x (parameters + 1) x (one scipy
+    evaluation): L-BFGS-B with exact finite differences would follow the same
+    path; noise in the differences can only make it slower.
 
     Returns:
-        dict with both final F, wall times (jflex's compile apart), evaluations
-        and the time ratio to the same cost.
+        dict with both sides' F, wall times (jflex's compile apart), evaluations,
+        the time ratio and whether it is measured or estimated.
     """
-    import scipy.optimize
-
     settings = CostSettings() if settings is None else settings
     F = scipy_objective(params, controller0, scenarios, settings)
     n = int(np.size(controller0.fast.gain))
-    evals = [0]
-    trace = []
     t0 = time.perf_counter()
+    F0 = F(np.zeros(n))
+    one_scipy_eval = time.perf_counter() - t0
+    scipy_out = {"method": "L-BFGS-B, 2-point finite differences", "fd_step": fd_step,
+                 "integrator": "solve_ivp RK45 per 1 ms interval, rtol 1e-9, atol 1e-11",
+                 "one_evaluation_s": one_scipy_eval, "F_start": float(F0)}
+    scipy_F = None
+    if scipy_iterations > 0:
+        import scipy.optimize
 
-    def counted(x):
-        evals[0] += 1
-        v = F(x)
-        trace.append((time.perf_counter() - t0, v))
-        return v
+        evals = [0]
 
-    F0 = counted(np.zeros(n))
-    first_eval = trace[0][0]
-    res = scipy.optimize.minimize(counted, np.zeros(n), method="L-BFGS-B", jac="2-point",
-                                  options={"maxiter": scipy_iterations, "eps": fd_step})
-    scipy_wall = time.perf_counter() - t0
-    scipy_F = float(res.fun)
+        def counted(x):
+            evals[0] += 1
+            return F(x)
 
-    # jflex: compile (the first value_and_grad) timed apart, then L-BFGS to scipy's F
+        t0 = time.perf_counter()
+        res = scipy.optimize.minimize(counted, np.zeros(n), method="L-BFGS-B", jac="2-point",
+                                      options={"maxiter": scipy_iterations, "eps": fd_step})
+        scipy_F = float(res.fun)
+        scipy_out.update(iterations=int(res.nit), evaluations=evals[0], F_final=scipy_F,
+                         wall_time_s=time.perf_counter() - t0, message=str(res.message))
+
     problem = tuning_problem(params, controller0, scenarios, settings)
     t0 = time.perf_counter()
     jax.block_until_ready(objective_value_and_grad(problem, jnp.zeros_like(controller0.fast.gain)))
@@ -301,35 +311,41 @@ def scipy_reference(params: ArmParams, controller0, scenarios, *, scipy_iteratio
         history.append((time.perf_counter() - t0, Fi))
 
     result = tune(params, controller0, scenarios, iterations=jflex_iterations, callback=callback,
-                  objective=settings.objective, torque_weight=settings.torque_weight,
+                  optimiser=optimiser, objective=settings.objective, torque_weight=settings.torque_weight,
                   dt_control=settings.dt_control, stability_margin=settings.stability_margin,
                   stability_weight=settings.stability_weight, path_points=settings.path_points)
-    reached = [t for t, Fi in history if Fi <= scipy_F]
-    jflex_time = (reached[0] + one_gradient) if reached else float("nan")
-    return {
-        "problem": {"scenarios": [s.describe() for s in scenarios], "parameters": n,
-                    "objective": settings.objective},
+    jflex_wall = time.perf_counter() - t0 + one_gradient  # the start's F and gradient included
+    out = {
+        "problem": {"scenarios": [s.describe() for s in scenarios], "parameters": n, "objective": settings.objective},
         "F_start": float(F0),
-        "scipy": {"method": "L-BFGS-B, 2-point finite differences", "fd_step": fd_step,
-                  "iterations": int(res.nit), "evaluations": evals[0], "F_final": scipy_F, "wall_time_s": scipy_wall,
-                  "one_evaluation_s": first_eval, "integrator": "solve_ivp RK45 per 1 ms interval, rtol 1e-9, atol 1e-11",
-                  "message": str(res.message)},
-        "jflex": {"method": "optax L-BFGS (jflex.tune), gradients through diffrax", "F_history": [Fi for _, Fi in history],
-                  "F_final": float(result.objective_history[-1]), "one_gradient_s": one_gradient,
-                  "compile_and_first_gradient_s": compile_and_first,
-                  "time_to_scipy_F_s": jflex_time, "reached_scipy_F": bool(reached),
+        "scipy": scipy_out,
+        "jflex": {"method": f"optax {optimiser} (jflex.tune), gradients through diffrax", "F_history": [Fi for _, Fi in history],
+                  "F_final": float(np.nanmin(np.asarray(result.objective_history))), "one_gradient_s": one_gradient,
+                  "compile_and_first_gradient_s": compile_and_first, "wall_time_s": jflex_wall,
                   "evaluations": result.evaluations},
-        "time_ratio_to_same_F": (scipy_wall / jflex_time) if reached else None,
-        "time_ratio_to_same_F_with_compile": (scipy_wall / (jflex_time + compile_and_first - one_gradient))
-        if reached else None,
     }
+    if scipy_F is not None:
+        reached = [t for t, Fi in history if Fi <= scipy_F]
+        jflex_time = (reached[0] + one_gradient) if reached else None
+        out["to_same_F"] = "measured: jflex's time to scipy's final F"
+        out["jflex"]["time_to_same_F_s"] = jflex_time
+        out["scipy"]["time_to_same_F_s"] = scipy_out["wall_time_s"]
+    else:
+        out["to_same_F"] = ("estimated: scipy's time to jflex's final F = jflex's evaluations x (parameters + 1) x "
+                            "one scipy evaluation (timed in this run)")
+        out["jflex"]["time_to_same_F_s"] = jflex_wall
+        out["scipy"]["time_to_same_F_s"] = result.evaluations * (n + 1) * one_scipy_eval
+    jt, st = out["jflex"]["time_to_same_F_s"], out["scipy"]["time_to_same_F_s"]
+    out["time_ratio_to_same_F"] = st / jt if jt else None
+    out["time_ratio_to_same_F_with_compile"] = st / (jt + compile_and_first - one_gradient) if jt else None
+    return out
 
 
 # --------------------------------------------------------------------------- the section
 
 
 def tuning_section(out_dir: str | None, quick: bool = False, progress: bool = True, designs=None,
-                   scipy: bool = False) -> dict:
+                   scipy: bool = False, optimiser: str = "lbfgs", iterations: dict | None = None) -> dict:
     """Tune the LTR design on both arms, check it on held-out manoeuvres, write the figures.
 
     Arguments:
@@ -339,6 +355,8 @@ def tuning_section(out_dir: str | None, quick: bool = False, progress: bool = Tr
         designs: the simulation section's fast designs (`jflex.report.default_designs`);
             default computed here.
         scipy: also run `scipy_reference` (minutes; needs scipy).
+        optimiser: `jflex.tune`'s optimiser ("lbfgs" or "adam").
+        iterations: {arm: budget} (default `ITERATIONS`, `QUICK_ITERATIONS` when quick).
 
     Returns:
         The ``tuning`` dict: per arm ``tip_y_residual_rms_before``/``_after`` (paper's
@@ -351,12 +369,13 @@ def tuning_section(out_dir: str | None, quick: bool = False, progress: bool = Tr
     t_final = 5.0 if quick else 8.0
     if designs is None:
         designs = default_designs(quick=quick)
-    budgets = QUICK_ITERATIONS if quick else ITERATIONS
+    budgets = iterations or (QUICK_ITERATIONS if quick else ITERATIONS)
     section: dict = {
         "start": "LTR compensator (the simulation section's composite_output, model design)",
         "objective": "tip_error: mean over [T, t_final] of (tip y - target y)^2; F = mean log J_s + "
                      "1e4 * (violation of log|z|/h <= -0.01 1/s along each path)^2",
-        "optimiser": "optax L-BFGS (zoom line search), delta relative to the start's gains",
+        "optimiser": ("optax L-BFGS (zoom line search)" if optimiser == "lbfgs" else "optax Adam, step 0.02")
+        + ", delta relative to the start's gains",
         "simulation_in_cost": "Merson, one fixed step per 1 ms interval (diffrax ConstantStepSize)",
         "reference_solver": "jflex.simulate default: adaptive Merson, rtol 1e-9, atol 1e-11",
         "t_final": t_final,
@@ -370,7 +389,7 @@ def tuning_section(out_dir: str | None, quick: bool = False, progress: bool = Tr
             held = {k: held[k] for k in ("paper_angles_T2", "payload_0.3kg_paper")}
         train = training_scenarios(t_final)
         entry, runs, _ = tune_arm(params, controller0, train, held, budgets[arm], progress, arm,
-                                  keep_runs=out_dir is not None)
+                                  keep_runs=out_dir is not None, optimiser=optimiser)
         entry["mu"] = float(jnp.asarray(_mu(params)))
         section[arm] = entry
         runs_all[arm] = runs
@@ -378,7 +397,8 @@ def tuning_section(out_dir: str | None, quick: bool = False, progress: bool = Tr
         params = ArmParams.paper_mu()
         controller0 = paper_controllers(params, design=designs["model"])["composite_output"]
         short = [Scenario(_paper.MANOEUVRE_Q0, _paper.MANOEUVRE_QF, 0.5, 1.0)]
-        section["scipy_reference"] = scipy_reference(params, controller0, short)
+        section["scipy_reference"] = scipy_reference(params, controller0, short, jflex_iterations=5,
+                                                     optimiser=optimiser)
     # the identification section of the other half of the issue goes beside this one (report.json "identification")
     if out_dir is not None:
         section["figures"] = write_tuning_figures(out_dir, section, runs_all)
@@ -497,11 +517,13 @@ def tuning_markdown(section: dict) -> str:
         lines.append("")
     ref = section.get("scipy_reference")
     if ref:
-        text = (f"Short problem ({ref['problem']['parameters']} parameters, one manoeuvre T = 0.5 s to 1 s): scipy "
-                f"L-BFGS-B with finite differences over a solve_ivp loop reached F = {ref['scipy']['F_final']:.4g} in "
-                f"{ref['scipy']['wall_time_s']:.0f} s ({ref['scipy']['evaluations']} evaluations); jflex reached it in "
-                f"{_g(ref['jflex']['time_to_scipy_F_s'])} s (compile {ref['jflex']['compile_and_first_gradient_s']:.0f} s "
-                f"apart): {_g(ref['time_ratio_to_same_F'])}x ({_g(ref['time_ratio_to_same_F_with_compile'])}x with compile).")
+        text = (f"Short problem ({ref['problem']['parameters']} parameters, one manoeuvre T = 0.5 s run to 1 s): "
+                f"jflex's L-BFGS took F from {ref['F_start']:.4g} to {ref['jflex']['F_final']:.4g} in "
+                f"{ref['jflex']['time_to_same_F_s']:.0f} s ({ref['jflex']['evaluations']} evaluations; compile "
+                f"{ref['jflex']['compile_and_first_gradient_s']:.0f} s apart); scipy L-BFGS-B with finite differences "
+                f"over a solve_ivp loop: one evaluation {ref['scipy']['one_evaluation_s']:.1f} s, to the same F "
+                f"{ref['scipy']['time_to_same_F_s']:.0f} s ({ref['to_same_F']}): {_g(ref['time_ratio_to_same_F'])}x "
+                f"({_g(ref['time_ratio_to_same_F_with_compile'])}x with jflex's compile).")
         lines += ["### Against scipy with finite differences", "", text, ""]
     for fig in section.get("figures", []):
         lines += [f"![{fig}]({fig})", ""]
