@@ -83,7 +83,9 @@ def test_tuning_lowers_the_cost_on_held_out_scenarios(tuned):
     """After 4 Adam steps the held-out costs (never seen by the optimiser) fall to 0.783x and 0.686x the start's.
 
     The bounds 0.85 and 0.80 pass those and fail a tuning half as effective (a 11 % and 16 % fall,
-    ratios 0.89 and 0.84) or none (1). The tuning scenarios' costs fall too (TRAIN_BOUND).
+    ratios 0.89 and 0.84) or none (1). The tuning scenarios' costs must fall too, each by at least 10 %
+    (TRAIN_BOUND 0.9: a check that the optimiser's own scenarios improve, looser than the held-out
+    bounds, not calibrated to the measured ratios).
     """
     before, after = np.asarray(tuned.held_out_before), np.asarray(tuned.held_out_after)
     assert before.shape == after.shape == (2,)
