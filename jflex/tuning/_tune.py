@@ -428,7 +428,9 @@ def tune(
         stability_margin, stability_weight, path_points: the stability constraint
             (module docstring).
         optimiser: "lbfgs" (`optax.lbfgs` with its zoom line search) or "adam"
-            (`optax.adam` with ``learning_rate``; the best iterate is returned).
+            (`optax.adam` with ``learning_rate``; a step into a non-finite cost
+            returns to the best iterate with a quarter of the step; the best
+            iterate is returned).
         iterations: the iteration budget.
         learning_rate: Adam's step in delta (relative units).
         gtol: converged when |dF/d delta| <= gtol.
@@ -468,6 +470,8 @@ def tune(
     history = [float(value)]
     evaluations = 1
     best = (float(value), delta, float(jnp.linalg.norm(grad)))
+    best_grad = grad
+    shrinks = 0
     converged = best[2] <= gtol
     it = 0
     message = ""
@@ -478,7 +482,7 @@ def tune(
         def step(delta, state, value, grad):
             return _lbfgs_step(problem, delta, state, value, grad)
     else:
-        adam = optax.adam(learning_rate)
+        adam = optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate)
         state = adam.init(delta)
 
         def step(delta, state, value, grad):
@@ -493,21 +497,32 @@ def tune(
         evaluations += int(trials)
         it += 1
         if not (np.isfinite(float(value)) and bool(jnp.all(jnp.isfinite(grad)))):
-            message = f"iteration {it}: non-finite cost or gradient; stopped at the best iterate"
             history.append(float("nan"))
-            break
+            if optimiser == "lbfgs":
+                message = f"iteration {it}: non-finite cost or gradient; stopped at the best iterate"
+                break
+            # Adam stepped out of the region where the loop can be simulated (e.g. an unstable compensator):
+            # back to the best iterate with a quarter of the step
+            shrinks += 1
+            delta, value, grad = best[1], best[0], best_grad
+            state = adam.init(delta)
+            state.hyperparams["learning_rate"] = jnp.asarray(learning_rate * 0.25**shrinks)
+            continue
         g = float(jnp.linalg.norm(grad))
         history.append(float(value))
         if callback is not None:
             callback(it, float(value), g)
         if float(value) < best[0]:
             best = (float(value), delta, g)
+            best_grad = grad
         converged = g <= gtol and float(value) <= best[0]
     delta = best[1]
+    if shrinks and not message:
+        message = f"Adam step shrunk {shrinks}x by 4 after non-finite costs; "
     if converged:
-        message = f"converged: |dF/d delta| = {best[2]:.2e} <= gtol = {gtol:g} after {it} iterations"
-    elif not message:
-        message = (f"iteration budget ({iterations}) spent, |dF/d delta| = {best[2]:.2e} > gtol = {gtol:g} "
+        message += f"converged: |dF/d delta| = {best[2]:.2e} <= gtol = {gtol:g} after {it} iterations"
+    elif not message or shrinks:
+        message += (f"iteration budget ({iterations}) spent, |dF/d delta| = {best[2]:.2e} > gtol = {gtol:g} "
                    "at the best iterate")
     controller = problem.controller(delta)
     (_, (cost_after, stab_after)), _ = objective_value_and_grad(problem, delta)
