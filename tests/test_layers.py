@@ -14,7 +14,7 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "jflex"
 RANK = {"validation": 0, "model": 1, "linalg": 1, "design": 2, "compleib": 3, "control": 3, "sim": 4, "batch": 5,
-        "identification": 5, "report": 6}
+        "identification": 5, "tuning": 5, "report": 6}
 
 
 def _imports(path: pathlib.Path):
