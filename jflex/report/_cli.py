@@ -74,9 +74,13 @@ def _reproduce(args) -> int:
 
 def _tuning_sections(args, sections: dict, parts: list[str], designs=None) -> None:
     """The issue's identification and tuning sections of report.json (``jflex tune``, ``jflex reproduce --tune``)."""
-    from . import _tune_report
+    from . import _identify_report, _tune_report
 
-    # identification (section 1 of the issue): sections["identification"] = identification_section(...) goes here
+    print("jflex tune: identifying the arm from the paper's printed numbers ...", flush=True)
+    t0 = time.perf_counter()
+    sections["identification"] = _identify_report.identification_section()
+    parts.append(_identify_report.identification_markdown(sections["identification"]))
+    print(f"  done in {time.perf_counter() - t0:.1f} s", flush=True)
     print("jflex tune: tuning the fast gains through the simulation ...", flush=True)
     t0 = time.perf_counter()
     sections["tuning"] = _tune_report.tuning_section(
@@ -121,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     rep.add_argument("--tune", action="store_true", help="also tune the fast gains through the simulation "
                      "(the report's tuning section; minutes)")
     rep.set_defaults(func=_reproduce)
-    tu = sub.add_parser("tune", help="tune the fast gains through the simulation: report.json (tuning), figures")
+    tu = sub.add_parser("tune", help="identify the arm from the printed numbers and tune the fast gains through the "
+                        "simulation: report.json (identification, tuning), figures")
     tu.add_argument("--out", required=True, help="output folder")
     tu.add_argument("--quick", action="store_true", help="reduced run for smoke use")
     tu.add_argument("--scipy", action="store_true", help="also time scipy L-BFGS-B with finite differences "
