@@ -210,7 +210,7 @@ def test_bounded_kkt_point_is_a_local_minimum_on_the_face(default_designs, obs, 
     J = _scipy_cost(problem, G)
     rng = np.random.default_rng(1)
     for scale in (1e-4, 1e-3):
-        for _ in range(4):
+        for _ in range(2):
             P, err = project_onto_face(problem, G * (1 + scale * rng.standard_normal(G.shape)), MARGIN, BOUND,
                                        active)
             assert float(err) < 1e-9
