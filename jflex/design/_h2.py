@@ -421,8 +421,13 @@ def _stabilise_theta_model(problems, c):
     return model
 
 
+def _poles(problem, theta):
+    """The closed-loop eigenvalues at theta, by numpy (feasibility tests only)."""
+    return np.linalg.eigvals(np.asarray(closed_loop(problem, problem.gain(theta))))
+
+
 def _abscissa(problems, theta):
-    return max(float(np.max(np.linalg.eigvals(np.asarray(closed_loop(p, p.gain(theta)))).real)) for p in problems)
+    return max(float(np.max(_poles(p, theta).real)) for p in problems)
 
 
 def _stabilise_theta(problems, theta, target, *, max_stages=60, inner=25):
@@ -574,8 +579,7 @@ def h2_design(
             st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
                                       jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()))
             J = sum(float(h2_cost(p, p.gain(st.G), check=False)) for p in problems)
-            feasible = all(bool(constraints.is_feasible(np.linalg.eigvals(np.asarray(closed_loop(p, p.gain(st.G))))))
-                           for p in problems)
+            feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
             record.update(cost=J if feasible else float("inf"), iterations=int(st.iterations))
             iterations += int(st.iterations)
             if feasible and np.isfinite(J) and J > 0 and (best is None or J < best[0]):
@@ -649,7 +653,7 @@ def _check_plants(plant, order, structure):
 def _inside_bound(problems, theta, bound):
     if bound is None:
         return True
-    return all(float(np.max(np.abs(np.linalg.eigvals(np.asarray(closed_loop(p, p.gain(theta))))))) < bound
+    return all(float(np.max(np.abs(_poles(p, theta)))) < bound
                for p in problems)
 
 
