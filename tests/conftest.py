@@ -1,8 +1,32 @@
-"""Shared test set-up: float64 on, and fixtures built once per session."""
+"""Shared test set-up: float64 on, one compilation cache for the run, and fixtures built once per session."""
+
+import os
+import shutil
+import tempfile
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+#: One persistent compilation cache for the whole run: the controller makes it before the xdist workers start,
+#: the workers and the subprocesses of the smoke tests (``python -m jflex``) inherit it through the environment,
+#: so that a program one process compiled is loaded, not compiled again, by the others. A cache key is the
+#: program, the jax version and the flags, so a hit is the same executable. Removed at the end of the run;
+#: a directory the user set is kept.
+_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+_OWN_CACHE = _CACHE_ENV not in os.environ and "PYTEST_XDIST_WORKER" not in os.environ
+if _OWN_CACHE:
+    os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="jflex-jax-cache-")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE:
+        shutil.rmtree(os.environ[_CACHE_ENV], ignore_errors=True)
+
 
 import contextlib
 import logging
