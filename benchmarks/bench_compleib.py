@@ -20,7 +20,9 @@ three starts h2_design itself uses):
 Per (plant, order): stabilised starts, the H2 norm, the relative KKT residual (one measure for every
 method: `jflex.design.kkt_from_gradients` with numpy gradients of J and of the real parts of the
 eigenvalues within 1e-2 of the margin), run time, time to the scipy BFGS value and to the best value
-(within 1e-3 relative; for the jflex rows the total run time, an upper bound), iterations. Summary:
+(within 1e-3 relative; for jflex from its recorded iterates, ``h2_design(record_iterates=True)``: the
+first feasible iterate within the tolerance, its time shared evenly within its compiled chunk),
+iterations. Summary:
 the number of problems where each method finds the lowest value (within 1e-3 relative), the
 performance profile and the total times.
 
@@ -282,7 +284,7 @@ def _run_methods(plant, problem, P, order, row, method_limit, quick, results):
     first = jflex.h2_design(plant, order, margin=MARGIN)
     first_s = time.perf_counter() - t
     row["stage"] = "jflex h2_design (second call)"
-    d = jflex.h2_design(plant, order, margin=MARGIN)
+    d = jflex.h2_design(plant, order, margin=MARGIN, record_iterates=True)
     row.update(compile_s=max(first_s - d.wall_time_s, 0.0), jflex_converged=bool(d.converged),
                jflex_kkt_own=d.kkt, jflex_message=d.message)
 
@@ -291,8 +293,12 @@ def _run_methods(plant, problem, P, order, row, method_limit, quick, results):
         stab = sum(bool(r.get("stabilised")) for r in runs)
         h2 = float(des.h2_norm) if np.isfinite(des.h2_norm) else np.inf
         k = kkt(P, np.asarray(des.theta)) if np.isfinite(h2) else np.inf
+        # (time, J) of every recorded iterate (J and feasibility by numpy/scipy, after the timed call), then
+        # the end point at the end of the call.
+        history = [(t, h2_cost(P, gain(P, th))) for t, th in des.stats.get("iterates", [])
+                   if abscissa(P, gain(P, th)) < -MARGIN * (1 - 1e-9)]
         return dict(stabilised=stab, h2=h2, kkt=k, run_s=des.wall_time_s, iterations=des.iterations,
-                    note="" if des.converged else des.message, history=[(des.wall_time_s, h2 ** 2)])
+                    note="" if des.converged else des.message, history=history + [(des.wall_time_s, h2 ** 2)])
 
     results["jflex"] = jflex_result(d)
     if problem.n_parameters == 0:
@@ -301,7 +307,8 @@ def _run_methods(plant, problem, P, order, row, method_limit, quick, results):
             results[m] = None
         return _finish(row, results)
     row["stage"] = LABELS["jflex_mu2"]
-    results["jflex_mu2"] = jflex_result(jflex.h2_design(plant, order, margin=MARGIN, solver=BarrierNewton(mu0=1e-2)))
+    results["jflex_mu2"] = jflex_result(jflex.h2_design(plant, order, margin=MARGIN, solver=BarrierNewton(mu0=1e-2),
+                                                        record_iterates=True))
 
     t = time.perf_counter()
     starts = h2_starts(plant, order, margin=MARGIN)
@@ -464,8 +471,9 @@ def summary(rows):
     notes.append("jflex h2_design (default) above the lowest value: " + ("; ".join(misses) or "none") + ".")
     notes.append(f"H2 norms below {ZERO_H2:g} count as 0 (the lowest value where the norm can be driven to 0).")
     notes.append("Times in seconds on one CPU thread. jflex run time = the second identical h2_design call "
-                 "(stabilisation of the starts included); its time to a value is its whole run time (an upper "
-                 "bound). The references' times include h2_starts (the stabilisation they are given) and come "
+                 "(stabilisation of the starts included); its time to a value is that of its first recorded "
+                 "iterate within the tolerance (`record_iterates=True`: an iterate's time is its compiled chunk's "
+                 "time shared evenly over the chunk's iterations). The references' times include h2_starts (the stabilisation they are given) and come "
                  "from their callback histories. Speed-up to scipy BFGS's value: scipy BFGS's time to its own final "
                  "value (within 1e-3) over the method's time to it, on the problems where the method reaches it.")
     return "\n".join(lines), notes

@@ -18,6 +18,7 @@ import jflex
 from jflex.design import (
     ControllerStructure,
     RESULTS,
+    closed_loop,
     cost_derivatives,
     h2_derivatives,
     h2_moerder_calise_gain,
@@ -54,8 +55,8 @@ def he1():
 
 @pytest.fixture(scope="module")
 def he1_static(he1):
-    """The default static design of HE1 (three seeded starts, margin 1e-3)."""
-    return jflex.h2_design(he1, 0, margin=MARGIN)
+    """The default static design of HE1 (three seeded starts, margin 1e-3), its iterates recorded."""
+    return jflex.h2_design(he1, 0, margin=MARGIN, record_iterates=True)
 
 
 @pytest.fixture(scope="module")
@@ -295,3 +296,19 @@ def test_bad_arguments_are_refused(he1):
         jflex.h2_design(he1, -1)
     with pytest.raises(ValueError, match="K0 must have shape"):
         jflex.h2_design(he1, 0, K0=np.zeros((3, 3)))
+
+
+def test_recorded_iterates_are_the_runs_iterates_in_time_order(he1_static):
+    # record_iterates keeps one (time, theta) per barrier-Newton iteration of every start: as many as the
+    # design's iteration count, in increasing time within the call, each feasible (the interior point never
+    # leaves the margin: numpy eigenvalues), and the end point of the design is one of them.
+    d = he1_static
+    trace = d.stats["iterates"]
+    times = np.array([t for t, _ in trace])
+    assert len(trace) == d.iterations > 0
+    assert np.all(np.diff(times) > 0) and 0 < times[0] and times[-1] <= d.wall_time_s
+    problem = h2_problem(jflex.compleib.load("HE1"), 0)
+    for _, theta in trace:
+        ev = np.linalg.eigvals(np.asarray(closed_loop(problem, problem.gain(jnp.asarray(theta)))))
+        assert ev.real.max() < -MARGIN
+    assert min(np.max(np.abs(theta - d.theta)) for _, theta in trace) == 0.0

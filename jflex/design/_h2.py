@@ -422,8 +422,28 @@ def _stabilise_theta_model(problems, c):
 
 
 def _poles(problem, theta):
-    """The closed-loop eigenvalues at theta, by numpy (feasibility tests only)."""
-    return np.linalg.eigvals(np.asarray(closed_loop(problem, problem.gain(theta))))
+    """The closed-loop eigenvalues at theta, by numpy (feasibility tests only; no JAX dispatch)."""
+    f = np.asarray
+    G = (f(problem.offset) + f(problem.basis) @ np.asarray(theta, dtype=float)).reshape(problem.n_gains)
+    return np.linalg.eigvals(f(problem.A_aug) - f(problem.B_aug) @ G @ f(problem.C_aug))
+
+
+@eqx.filter_jit
+def _evaluate(problems, theta):
+    """(J by the Kronecker solver, J by the matrix-sign solver, the gradient of J in theta), summed over the
+    plants; one compiled call (the end-point checks of `h2_design`)."""
+    J = J_sign = 0.0
+    grad = jnp.zeros_like(theta)
+    for p in problems:
+        Jp, g = jax.value_and_grad(lambda G, p=p: h2_cost(p, G, check=False))(p.gain(theta))
+        J, grad = J + Jp, grad + p.basis.T @ g.ravel()
+        J_sign = J_sign + h2_cost(p, p.gain(theta), check=False, method="sign")
+    return J, J_sign, grad
+
+
+def _cost(problems, theta) -> float:
+    """J at theta, summed over the plants (`_evaluate`)."""
+    return float(_evaluate(problems, jnp.asarray(theta))[0])
 
 
 def _abscissa(problems, theta):
@@ -511,6 +531,7 @@ def h2_design(
     seed: int = 0,
     solver: BarrierNewton | None = None,
     tol: float = 1e-6,
+    record_iterates: bool = False,
 ) -> H2Design:
     """A fixed-order H2 controller: minimise ||T_zw||_2 subject to the spectral constraints.
 
@@ -531,6 +552,10 @@ def h2_design(
         seed: the seed of the random starts (numpy ``default_rng``).
         solver: the `BarrierNewton` to run (default ``BarrierNewton(mu0=1e-4)``).
         tol: the KKT tolerance of ``converged``.
+        record_iterates: keep every barrier-Newton iterate of every start in ``stats["iterates"]``, as
+            (seconds since the call began, theta) pairs: the solver runs in compiled chunks, and an
+            iterate's time is its chunk's time shared evenly over the chunk's iterations (for measuring
+            the time to a value; the points inside a barrier stage are feasible, not minimisers).
 
     Returns:
         An `H2Design`. ``converged`` False with ``result`` saying why: no start could be stabilised
@@ -564,10 +589,11 @@ def h2_design(
         return _finalise_h2(problems, theta, constraints, tol, 0, t0, margin, stats)
 
     runs, iterations, best = [], 0, None
+    trace = [] if record_iterates else None
     for theta, ok in _starts(problems, K0, starts, seed, margin, max_pole_magnitude):
         record = dict(stabilised=bool(ok))
         if ok:
-            J0 = sum(float(h2_cost(p, p.gain(theta), check=False)) for p in problems)
+            J0 = _cost(problems, theta)
             if J0 == 0.0:
                 # N N^T = 0 (the disturbance does not enter the loop): J = 0 for every stabilising
                 # controller, so this start is a global minimum.
@@ -577,8 +603,9 @@ def h2_design(
                 break
             mu0 = solver.mu0 * J0
             st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
-                                      jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()))
-            J = sum(float(h2_cost(p, p.gain(st.G), check=False)) for p in problems)
+                                      jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()),
+                                      on_chunk=None if trace is None else functools.partial(_record, trace, t0))
+            J = _cost(problems, st.G)
             feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
             record.update(cost=J if feasible else float("inf"), iterations=int(st.iterations))
             iterations += int(st.iterations)
@@ -586,9 +613,20 @@ def h2_design(
                 best = (J, st.G)
         runs.append(record)
     stats = dict(runs=runs, starts=len(runs), tol=float(tol))
+    if trace is not None:
+        stats["iterates"] = trace
     if best is None:
         return _not_stabilised(first, iterations, t0, margin, stats)
     return _finalise_h2(problems, best[1], constraints, tol, iterations, t0, margin, stats)
+
+
+def _record(trace, t0, began, thetas, ran):
+    """`barrier_newton_host`'s on_chunk for ``record_iterates``: the chunk's iterates, timed."""
+    ran = np.asarray(ran)
+    thetas = np.asarray(thetas)[ran]
+    end = time.perf_counter()
+    for i, theta in enumerate(thetas):
+        trace.append((began - t0 + (i + 1) / len(thetas) * (end - began), theta))
 
 
 def _not_stabilised(first, iterations, t0, margin, stats):
@@ -661,18 +699,12 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
     """The `H2Design` at theta: independent cost check and the KKT certificate in theta."""
     first = problems[0]
     theta = jnp.asarray(theta)
-    J = 0.0
-    J_sign = 0.0
-    grad = np.zeros(first.n_parameters)
+    J, J_sign, grad = (np.asarray(x) for x in _evaluate(problems, theta))
+    J, J_sign = float(J), float(J_sign)
     active = []
-    alpha = -np.inf
+    alpha = _abscissa(problems, theta)
     for p in problems:
         G = p.gain(theta)
-        Jp, g = jax.value_and_grad(lambda G: h2_cost(p, G, check=False))(G)
-        J += float(Jp)
-        J_sign += float(h2_cost(p, G, check=False, method="sign"))
-        grad += np.asarray(p.basis.T @ g.ravel())
-        alpha = max(alpha, float(np.max(np.linalg.eigvals(np.asarray(closed_loop(p, G))).real)))
         for name, fn, value in constraints.near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
             gc = np.asarray(p.basis.T @ jax.grad(fn)(G).ravel())
             active.append((f"{name}" if len(problems) == 1 else f"{name}[{len(active)}]", gc, value))
