@@ -188,3 +188,17 @@ def test_bad_input(paper_mu_params, paper_mu_model, start):
         gain_schedule(paper_mu_model, [0.0], start, max_iter=3)
     with pytest.raises(ValueError, match="G must be"):
         gain_schedule(paper_mu_model, [0.0], jflex.FastGain.compensator(jnp.zeros((4, 5)), start.structure))
+    with pytest.raises(ValueError, match="not both"):
+        gain_schedule(paper_mu_model, [0.0], start, solver=jflex.design.BarrierNewton(), max_iterations=3)
+    with pytest.raises(ValueError, match="BarrierNewton"):
+        multi_model_design(paper_mu_params, [0.0], start, solver="barrier-newton")
+
+
+def test_solver_object_is_the_keyword_options(schedule, multi, paper_mu_model, paper_mu_params, start):
+    # solver=BarrierNewton(max_iterations=4) is the same run as max_iterations=4 (the keyword options are the
+    # fields of BATCH_SOLVER): the same gains to the last bit. Four Newton steps do not reach the tolerance:
+    # the multi-model result says so (not_stationary, not converged).
+    solver = jflex.design.BarrierNewton(max_iterations=ITERATIONS)
+    again = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, solver=solver, mode="map")
+    np.testing.assert_array_equal(again.G, schedule.G)
+    assert not multi.converged and multi.result == jflex.design.RESULTS.not_stationary

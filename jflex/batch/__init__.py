@@ -1,6 +1,7 @@
 """Batches: sharded maps and resumable chunked runs, robustness sweeps over q2, payload and stiffness, gain schedules and multi-model designs."""
 
 from ._multimodel import BATCH_DEFAULTS as BATCH_DEFAULTS
+from ._multimodel import BATCH_SOLVER as BATCH_SOLVER
 from ._multimodel import GainSchedule as GainSchedule
 from ._multimodel import MultiModelDesign as MultiModelDesign
 from ._multimodel import gain_schedule as gain_schedule

@@ -19,6 +19,7 @@ fine q2 grid with `jflex.batch.sweep`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from typing import Any
@@ -31,8 +32,9 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..control import FastGain, fast_gain
 from ..design import (
-    BARRIER_DEFAULTS,
     KKT_TOLERANCE,
+    RESULTS,
+    BarrierNewton,
     CompensatorStructure,
     Objective,
     barrier_newton_run,
@@ -55,19 +57,27 @@ from ._sweep import (
     sweep,
 )
 
-#: Options of the batched interior-point loop: the single design's (`jflex.design`; mu0 relative
-#: to J(G0)) with a larger iteration budget. mu0 = 1e-4: from the q2 = 0 stabilising start, (1, 3),
-#: rho = 1e-6, 60 inner iterations, the loop ends at J 33.7 at q2 = 0 and 17.3 at q2 = 45 deg
-#: against 65.7 and 74.8 with mu0 = 1e-2 (and 37.5, 17.5 with mu0 = 1e-6).
-BATCH_DEFAULTS = {**BARRIER_DEFAULTS, "max_iterations": 3000}
+#: The solver of the batched and multi-model designs: the single design's interior point
+#: (`jflex.design.BarrierNewton`, mu0 relative to J(G0)) with a larger iteration budget, run in a
+#: ``lax.while_loop`` inside the batch.
+BATCH_SOLVER = BarrierNewton(max_iterations=3000)
+
+#: `BATCH_SOLVER`'s fields, by name (the keyword options of `gain_schedule` and `multi_model_design`).
+BATCH_DEFAULTS = {f.name: getattr(BATCH_SOLVER, f.name) for f in dataclasses.fields(BarrierNewton)}
 
 
-def _options(options: dict) -> dict:
+def _batch_solver(solver: BarrierNewton | None, options: dict) -> BarrierNewton:
+    """The `BarrierNewton` of a batched design: ``solver``, or `BATCH_SOLVER` with the keyword options as fields."""
+    if solver is not None:
+        if options:
+            raise ValueError(f"give solver= or optimiser options {sorted(options)}, not both")
+        if not isinstance(solver, BarrierNewton):
+            raise ValueError(f"solver must be a jflex.design.BarrierNewton, got {type(solver).__name__}")
+        return solver
     unknown = set(options) - set(BATCH_DEFAULTS)
     if unknown:
         raise ValueError(f"unknown optimiser options: {sorted(unknown)} (known: {sorted(BATCH_DEFAULTS)})")
-    return {k: jnp.asarray(v, dtype=jnp.float64 if isinstance(v, float) else jnp.int64)
-            for k, v in {**BATCH_DEFAULTS, **options}.items()}
+    return dataclasses.replace(BATCH_SOLVER, **options)
 
 
 def _problem_at(plant, obs_indices, rho):
@@ -138,25 +148,21 @@ class GainSchedule(eqx.Module):
 
 
 def _schedule_kernel(q2, static):
-    model, start, margin, rho, tol, opts = static
+    model, start, margin, rho, tol, solver = static
     plant = fast_subsystem(model, q2)
     problem, K_full = _problem_at(plant, start.structure.obs_indices, rho)
     G0 = start.G
     obj = Objective(problem, G0)
     ok0 = is_feasible(obj, G0, margin, None)
     model = phi_model(obj, "margin", margin, None)
-    mu0 = opts["mu0"] * ltr_cost(problem, jnp.where(ok0, G0, 0.0), check=False)
-    st = barrier_newton_run(
-        model, G0, jnp.where(ok0, mu0, 1.0), mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
-        inner_tol=opts["inner_tol"], max_inner=opts["max_inner"], max_iterations=opts["max_iterations"],
-        max_stages=opts["max_stages"],
-    )
+    mu0 = solver.mu0 * ltr_cost(problem, jnp.where(ok0, G0, 0.0), check=False)
+    st = barrier_newton_run(model, G0, jnp.where(ok0, mu0, 1.0), **solver.options())
     G = st.G
     abscissa = spectral_abscissa(closed_loop(problem, G))
     feasible = abscissa < -margin * (1 - 1e-9)
     cost = jnp.where(abscissa < 0, ltr_cost(problem, jnp.where(abscissa < 0, G, G0), check=False), jnp.inf)
     lqr_ok = spectral_abscissa(plant.A - plant.B @ K_full) < 0
-    converged = lqr_ok & ok0 & feasible & (st.stationarity <= tol) & (st.iterations < opts["max_iterations"])
+    converged = lqr_ok & ok0 & feasible & (st.stationarity <= tol) & (st.iterations < solver.max_iterations)
     return {
         "K_full": K_full,
         "lqr_stable": lqr_ok,
@@ -181,6 +187,7 @@ def gain_schedule(
     tol: float = KKT_TOLERANCE,
     devices=None,
     mode: str = "map",
+    solver: BarrierNewton | None = None,
     **options,
 ) -> GainSchedule:
     """Redesign the full-state LQR and the LTR compensator at every q2 of a grid, in one vmapped call.
@@ -200,7 +207,9 @@ def gain_schedule(
             one compiled call; "vmap": ``jax.vmap`` of the whole optimiser, for
             GPUs (on CPU its batched LAPACK calls can deadlock in XLA's thread
             pool, docs/architecture.md: there it warns and runs "map").
-        **options: optimiser options (`BATCH_DEFAULTS`).
+        solver: the `jflex.design.BarrierNewton` each element runs (default `BATCH_SOLVER`).
+        **options: instead of ``solver``, fields of `BATCH_SOLVER` to change (`BATCH_DEFAULTS`), e.g.
+            ``max_iterations=500``.
 
     Returns:
         A `GainSchedule`; ``converged`` and `GainSchedule.messages` report per element.
@@ -217,7 +226,7 @@ def gain_schedule(
     if not rho > 0 or not margin >= 0:
         raise ValueError(f"rho must be > 0 and margin >= 0, got rho={rho}, margin={margin}")
     static = (model, start, jnp.asarray(float(margin)), jnp.asarray(float(rho)), jnp.asarray(float(tol)),
-              _options(options))
+              _batch_solver(solver, options).compiled())
     if mode == "vmap" and all(d.platform == "cpu" for d in (jax.devices() if devices is None else devices)):
         warnings.warn("gain_schedule(mode='vmap') can deadlock on CPU (batched LAPACK calls in XLA's thread pool); "
                       "running mode='map' instead", RuntimeWarning, stacklevel=2)
@@ -251,6 +260,8 @@ class MultiModelDesign(eqx.Module):
         stable_on_check_grid: whether the closed loop is stable at every point of that grid.
         wall_time_s: the call's wall time (compilation included).
         aggregate: "sum" or "smoothmax".
+        result: a `jflex.design.RESULTS` item: successful (= converged), infeasible (some configuration
+            misses the margin) or not_stationary (the stationarity or the iteration limit).
     """
 
     G: Float[Array, "p q"]
@@ -267,6 +278,7 @@ class MultiModelDesign(eqx.Module):
     stable_on_check_grid: bool = False
     wall_time_s: float = 0.0
     aggregate: str = eqx.field(static=True, default="sum")
+    result: RESULTS = eqx.field(default_factory=lambda: RESULTS.not_stationary)
 
     @property
     def controller(self) -> FastGain:
@@ -305,11 +317,9 @@ def aggregate_model(objs, margin, temperature, aggregate):
 
 
 @eqx.filter_jit
-def _multi_model_run(objs, G0, mu0, margin, temperature, aggregate, opts):
+def _multi_model_run(objs, G0, mu0, margin, temperature, aggregate, solver):
     model = aggregate_model(objs, margin, temperature, aggregate)
-    return barrier_newton_run(model, G0, mu0, mu_factor=opts["mu_factor"], mu_final=opts["mu_final"],
-                               inner_tol=opts["inner_tol"], max_inner=opts["max_inner"],
-                               max_iterations=opts["max_iterations"], max_stages=opts["max_stages"])
+    return barrier_newton_run(model, G0, mu0, **solver.options())
 
 
 def multi_model_design(
@@ -325,6 +335,7 @@ def multi_model_design(
     margin: float = 0.01,
     tol: float = KKT_TOLERANCE,
     check_grid_q2=None,
+    solver: BarrierNewton | None = None,
     **options,
 ) -> MultiModelDesign:
     """One compensator for several configurations: minimise the sum or a smooth max of their LTR costs.
@@ -348,7 +359,8 @@ def multi_model_design(
         rho, margin, tol: as in `gain_schedule`.
         check_grid_q2: the fine q2 grid for the check afterwards (default 361 points
             in [-pi, pi]); None checks nothing only if given as an empty list.
-        **options: optimiser options (`BATCH_DEFAULTS`).
+        solver: the `jflex.design.BarrierNewton` to run (default `BATCH_SOLVER`).
+        **options: instead of ``solver``, fields of `BATCH_SOLVER` to change (`BATCH_DEFAULTS`).
 
     Returns:
         A `MultiModelDesign` with the check on the fine grid.
@@ -399,17 +411,18 @@ def multi_model_design(
     objs = [Objective(p, start.G) for p in problems]
     costs0 = np.array([float(ltr_cost(p, start.G, check=False)) for p in problems])
     T = temperature * float(np.max(costs0))
-    opts = _options(options)
-    mu0 = jnp.asarray(float(opts["mu0"]) * float(np.max(costs0)))
-    st = _multi_model_run(objs, start.G, mu0, jnp.asarray(float(margin)), jnp.asarray(T), aggregate, opts)
+    solver = _batch_solver(solver, options)
+    mu0 = jnp.asarray(float(solver.mu0) * float(np.max(costs0)))
+    st = _multi_model_run(objs, start.G, mu0, jnp.asarray(float(margin)), jnp.asarray(T), aggregate,
+                          solver.compiled())
     G = jnp.asarray(st.G)
     costs = np.array([float(ltr_cost(p, G, check=False)) for p in problems])
     alphas = np.array([float(spectral_abscissa(closed_loop(p, G))) for p in problems])
     objective = float(np.sum(costs)) if aggregate == "sum" else float(T * np.log(np.sum(np.exp((costs - costs.max()) / T)))
                                                                        + costs.max())
     feasible = bool(np.all(alphas < -margin * (1 - 1e-9)))
-    max_iterations = int(options.get("max_iterations", BATCH_DEFAULTS["max_iterations"]))
-    converged = feasible and float(st.stationarity) <= tol and int(st.iterations) < max_iterations
+    converged = feasible and float(st.stationarity) <= tol and int(st.iterations) < int(solver.max_iterations)
+    result = RESULTS.successful if converged else RESULTS.not_stationary if feasible else RESULTS.infeasible
     fine = np.linspace(-np.pi, np.pi, 361) if check_grid_q2 is None else np.asarray(check_grid_q2, dtype=float)
     check = None
     stable = False
@@ -424,5 +437,5 @@ def multi_model_design(
         G=np.asarray(G), structure=start.structure, q2=q2, payload_mass=payload, costs=costs, objective=objective,
         spectral_abscissae=alphas, stationarity=float(st.stationarity), iterations=int(st.iterations),
         converged=converged, check=check, stable_on_check_grid=stable, wall_time_s=time.perf_counter() - t0,
-        aggregate=aggregate,
+        aggregate=aggregate, result=result,
     )

@@ -47,16 +47,17 @@ class TrustRegionUpdate(eqx.Module):
     ``noise`` > 0 accepts a step whose predicted decrease and rise of f are within noise |f| (next to a
     stationary point the ratio is rounding noise; else the region would collapse there).
     Used by the interior point (`jflex.design.BarrierNewton`) and the face method (`jflex.design.FaceNewton`).
+    The fields are static: they choose the branches of the update (a new value compiles anew).
     """
 
-    accept_ratio: float = 1e-4
-    shrink_ratio: float = 0.25
-    shrink: float = 0.25
-    shrink_to_step: bool = True
-    grow_ratio: float = 0.75
-    grow_fraction: float = 0.99
-    max_radius: float = 10.0
-    noise: float = 0.0
+    accept_ratio: float = eqx.field(static=True, default=1e-4)
+    shrink_ratio: float = eqx.field(static=True, default=0.25)
+    shrink: float = eqx.field(static=True, default=0.25)
+    shrink_to_step: bool = eqx.field(static=True, default=True)
+    grow_ratio: float = eqx.field(static=True, default=0.75)
+    grow_fraction: float = eqx.field(static=True, default=0.99)
+    max_radius: float = eqx.field(static=True, default=10.0)
+    noise: float = eqx.field(static=True, default=0.0)
 
     def ratio(self, f, f_new, predicted):
         """(ratio, in_noise) of a trial value f_new against f with the predicted decrease."""
