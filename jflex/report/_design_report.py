@@ -32,6 +32,7 @@ from ..design import (
 )
 from ..model import paper as _paper
 from ..model import paper_fast_subsystem
+from ._io import save_figure
 
 #: The canonical problem of issue 5 (margin 0.01 in the fast time scale, rho = 1e-6).
 CANONICAL = dict(rho=_paper.COMPENSATOR_RHO, margin=0.01)
@@ -197,9 +198,7 @@ def write_fig2(out_dir: str, section: dict | None = None, system=None, omegas=No
     ax.set_title("Fig. 2a: return difference at the plant input (solid max, dashed min)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(paths[0], dpi=120)
-    plt.close(fig)
+    save_figure(fig, paths[0])
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for label, sig, col in curves:
@@ -212,7 +211,5 @@ def write_fig2(out_dir: str, section: dict | None = None, system=None, omegas=No
     ax.set_ylim(0, 2.5)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(paths[1], dpi=120)
-    plt.close(fig)
+    save_figure(fig, paths[1])
     return paths

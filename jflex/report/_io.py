@@ -57,3 +57,22 @@ def write_csv(path: str | os.PathLike, rows: list[dict], fieldnames: list[str] |
         writer.writerows(rows)
     os.replace(tmp, path)
     return path
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> str:
+    """Lay out a matplotlib figure, write it to ``path`` and close it (every figure of the report).
+
+    Arguments:
+        fig: the figure.
+        path: the file to write (its extension picks the format).
+        dpi: the resolution.
+
+    Returns:
+        The file's name (``os.path.basename(path)``).
+    """
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return os.path.basename(os.fspath(path))

@@ -39,6 +39,7 @@ from ..model import (
 )
 from ..model import paper as _paper
 from ..sim import linearised_loop, simulate, simulation_metrics
+from ._io import save_figure
 
 CONTROLLERS = ("slow", "composite_full_state", "composite_output")
 LABELS = {
@@ -321,9 +322,7 @@ def _joints_figure(path, result, title):
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _tip_figure(path, result, target, title):
@@ -339,9 +338,7 @@ def _tip_figure(path, result, target, title):
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _comparison_figure(path, runs, quantity, ylabel, title, log_after=None):
@@ -368,9 +365,7 @@ def _comparison_figure(path, runs, quantity, ylabel, title, log_after=None):
         ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3)
         ax.legend(loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def write_figures(out_dir: str, results: dict) -> list[str]:
@@ -436,10 +431,7 @@ def write_figures(out_dir: str, results: dict) -> list[str]:
         ax.set_title(f"{arm} arm, slow control: wrong-way start")
         ax.grid(alpha=0.3)
         ax.legend(loc="best")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "fig_tip_wrong_way_start.png"), dpi=120)
-    plt.close(fig)
-    written.append("fig_tip_wrong_way_start.png")
+    written.append(save_figure(fig, os.path.join(out_dir, "fig_tip_wrong_way_start.png")))
     return written
 
 

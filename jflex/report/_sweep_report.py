@@ -16,7 +16,7 @@ from ..batch import (
     sweep,
 )
 from ..model import ArmParams
-from ._io import write_csv
+from ._io import save_figure, write_csv
 
 # --------------------------------------------------------------------------- writers
 
@@ -90,9 +90,7 @@ def plot_sweep(path: str, results: dict[str, SweepResult], *, title: str | None 
     for ax in axes:
         ax.grid(True, alpha=0.3)
     axes[0].set_title(title or "Fixed q2 = 0 designs over q2 (shaded: closed loop unstable)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 
@@ -211,7 +209,5 @@ def plot_gain_schedule(path: str, schedule: GainSchedule, *, title: str | None =
         ax.grid(True, alpha=0.3)
     axes[2].set_xlabel("q2 (deg)")
     axes[0].set_title(title or "Gain schedule over q2 (red: element did not converge)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
     return path

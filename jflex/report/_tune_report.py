@@ -35,6 +35,7 @@ from ..tuning import (
     tune,
     tuning_problem,
 )
+from ._io import save_figure
 
 #: The iteration budgets of `tuning_section` (L-BFGS iterations), full and quick.
 ITERATIONS = {"paper_mu": 10, "stated": 10}
@@ -443,11 +444,7 @@ def write_tuning_figures(out_dir: str, section: dict, runs: dict) -> list[str]:
             ax.set_xlabel("time (s)")
             ax.grid(alpha=0.3)
             ax.legend(loc="best")
-        fig.tight_layout()
-        name = f"fig_tuning_tip_{arm}.png"
-        fig.savefig(os.path.join(out_dir, name), dpi=120)
-        plt.close(fig)
-        written.append(name)
+        written.append(save_figure(fig, os.path.join(out_dir, f"fig_tuning_tip_{arm}.png")))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, arm in zip(axes, ("paper_mu", "stated"), strict=True):
         entry = section.get(arm)
@@ -465,10 +462,7 @@ def write_tuning_figures(out_dir: str, section: dict, runs: dict) -> list[str]:
         ax.set_title(f"{arm}: paper's manoeuvre (tuned on) and held-out")
         ax.legend(loc="best")
         ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "fig_tuning_held_out.png"), dpi=120)
-    plt.close(fig)
-    written.append("fig_tuning_held_out.png")
+    written.append(save_figure(fig, os.path.join(out_dir, "fig_tuning_held_out.png")))
     fig, ax = plt.subplots(figsize=(7, 4))
     for arm in ("paper_mu", "stated"):
         if arm in section:
@@ -479,10 +473,7 @@ def write_tuning_figures(out_dir: str, section: dict, runs: dict) -> list[str]:
     ax.set_ylabel("F = mean log J_s + penalty")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "fig_tuning_history.png"), dpi=120)
-    plt.close(fig)
-    written.append("fig_tuning_history.png")
+    written.append(save_figure(fig, os.path.join(out_dir, "fig_tuning_history.png")))
     return written
 
 
