@@ -289,6 +289,28 @@ def test_zero_h2_norm_is_a_global_minimum():
     assert d.converged and d.h2_norm == 0.0 and d.spectral_abscissa <= -MARGIN, d.message
 
 
+def test_h2_norm_driven_to_zero_is_a_global_minimum():
+    # On AC1 a static controller can keep the disturbance from z: the barrier method drives J from its start's
+    # value to zero to rounding. J >= 0 for every controller, so that end point is a global minimum: reported
+    # as converged (not as a KKT point whose relative residual is undefined), after the first start. J is
+    # recomputed by scipy on the closed loop assembled with numpy (K = [[D_K]], order 0): below 1e-20 of the
+    # start's J (the run reaches about 1e-27).
+    plant = jflex.compleib.load("AC1")
+    (theta0, ok), = jflex.design.h2_starts(plant, 0, starts=1)
+    d = jflex.h2_design(plant, 0)
+
+    def J_scipy(K):
+        Acl, Bcl, Ccl, _ = closed_loop_numpy(plant, K, 0)
+        return float(np.trace(Ccl @ scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T) @ Ccl.T))
+
+    problem = h2_problem(plant, 0)
+    J0 = J_scipy(-np.asarray(problem.gain(jnp.asarray(theta0))))
+    assert ok and J0 > 1e-3
+    assert d.converged and d.result == RESULTS.successful, d.message
+    assert d.stats["starts"] == 1 and d.spectral_abscissa <= -MARGIN
+    assert 0.0 <= J_scipy(d.K) <= 1e-20 * J0 and d.h2_norm ** 2 <= 1e-20 * J0
+
+
 def test_bad_arguments_are_refused(he1):
     with pytest.raises(ValueError, match="margin"):
         jflex.h2_design(he1, 0, margin=-1.0)

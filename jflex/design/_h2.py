@@ -517,6 +517,9 @@ class H2Design(eqx.Module):
 
 H2_DEFAULT_STARTS = 3
 H2_START_SCALE = 0.1
+#: A J at most this times the J of its start is zero to rounding: J >= 0 for every controller, so such a
+#: point is a global minimum (plants whose disturbance a controller can keep from z, e.g. AC1).
+H2_ZERO = float(np.finfo(float).eps)
 
 
 def h2_design(
@@ -558,7 +561,9 @@ def h2_design(
             the time to a value; the points inside a barrier stage are feasible, not minimisers).
 
     Returns:
-        An `H2Design`. ``converged`` False with ``result`` saying why: no start could be stabilised
+        An `H2Design`. A J zero to rounding (at most `H2_ZERO` times its start's J, by both Lyapunov
+        solvers) is a global minimum (J >= 0): converged, and no further start is run. ``converged`` False
+        with ``result`` saying why: no start could be stabilised
         (``no_stabilising_start``: no controller of this order with the margin was found), or the end
         point is not a KKT point within ``tol``.
 
@@ -599,7 +604,7 @@ def h2_design(
                 # controller, so this start is a global minimum.
                 record.update(cost=0.0, iterations=0)
                 runs.append(record)
-                best = (0.0, theta)
+                best = (0.0, theta, 0.0)
                 break
             mu0 = solver.mu0 * J0
             st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
@@ -609,15 +614,18 @@ def h2_design(
             feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
             record.update(cost=J if feasible else float("inf"), iterations=int(st.iterations))
             iterations += int(st.iterations)
-            if feasible and np.isfinite(J) and J > 0 and (best is None or J < best[0]):
-                best = (J, st.G)
+            if feasible and np.isfinite(J) and (best is None or J < best[0]):
+                best = (J, st.G, H2_ZERO * J0)
+            if feasible and J <= H2_ZERO * J0:
+                runs.append(record)  # zero to rounding: a global minimum, no further start can do better
+                break
         runs.append(record)
     stats = dict(runs=runs, starts=len(runs), tol=float(tol))
     if trace is not None:
         stats["iterates"] = trace
     if best is None:
         return _not_stabilised(first, iterations, t0, margin, stats)
-    return _finalise_h2(problems, best[1], constraints, tol, iterations, t0, margin, stats)
+    return _finalise_h2(problems, best[1], constraints, tol, iterations, t0, margin, stats, zero=best[2])
 
 
 def _record(trace, t0, began, thetas, ran):
@@ -695,8 +703,9 @@ def _inside_bound(problems, theta, bound):
                for p in problems)
 
 
-def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stats):
-    """The `H2Design` at theta: independent cost check and the KKT certificate in theta."""
+def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stats, zero=0.0):
+    """The `H2Design` at theta: independent cost check and the KKT certificate in theta; a J (by both
+    Lyapunov solvers) at most ``zero`` is a global minimum (`H2_ZERO`)."""
     first = problems[0]
     theta = jnp.asarray(theta)
     J, J_sign, grad = (np.asarray(x) for x in _evaluate(problems, theta))
@@ -708,11 +717,12 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
         for name, fn, value in constraints.near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
             gc = np.asarray(p.basis.T @ jax.grad(fn)(G).ravel())
             active.append((f"{name}" if len(problems) == 1 else f"{name}[{len(active)}]", gc, value))
-    if J == 0.0 and J_sign == 0.0:
-        # J >= 0 everywhere: a stabilising point with J = 0 is a global minimum (the relative KKT measure is
-        # undefined there; it is reported as 0).
+    if J <= zero and abs(J_sign) <= zero:
+        # J >= 0 everywhere: a stabilising point with J = 0 (to rounding) is a global minimum (the relative KKT
+        # measure is undefined there; it is reported as 0).
         kkt = dict(kkt=0.0, stationarity=0.0, complementarity=0.0, multipliers={})
-        stats = dict(stats, note="J = 0: the disturbance does not reach z in closed loop (a global minimum)")
+        stats = dict(stats, note="J = 0 to rounding: the disturbance does not reach z in closed loop (a global "
+                                 "minimum)")
         trustworthy = True
     else:
         kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
