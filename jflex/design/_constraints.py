@@ -283,60 +283,61 @@ class AbstractClusterConstraint(AbstractSpectralConstraint):
         return self.value_on(problem, G, U)
 
 
-class MarginPairSum(AbstractClusterConstraint):
+class _MarginCluster(AbstractClusterConstraint):
+    """The margin's cluster form on the two rightmost eigenvalues: entry ``index`` of
+    `margin_pair_constraints`."""
+
+    margin: float
+    single: ClassVar[str] = "margin"
+    cluster: ClassVar[str] = "slow"
+    index: ClassVar[int]
+
+    @property
+    def scale(self) -> float:
+        return max(self.margin, 1e-12)
+
+    def from_invariants(self, s, p):
+        return margin_pair_constraints(s, p, self.margin)[self.index]
+
+
+class _BoundCluster(AbstractClusterConstraint):
+    """The bound's cluster form on the two largest eigenvalues: entry ``index`` of `bound_pair_constraints`."""
+
+    bound: float
+    single: ClassVar[str] = "pole_magnitude"
+    cluster: ClassVar[str] = "fast"
+    index: ClassVar[int]
+
+    def from_invariants(self, s, p):
+        return bound_pair_constraints(s, p, self.bound)[self.index]
+
+
+class MarginPairSum(_MarginCluster):
     """c_sum = s / 2 + margin <= 0 on the two rightmost eigenvalues (the margin's cluster form, with `MarginPairProduct`)."""
 
-    margin: float
     name: ClassVar[str] = "pair_sum"
-    single: ClassVar[str] = "margin"
-    cluster: ClassVar[str] = "slow"
-
-    @property
-    def scale(self) -> float:
-        return max(self.margin, 1e-12)
-
-    def from_invariants(self, s, p):
-        return margin_pair_constraints(s, p, self.margin)[0]
+    index: ClassVar[int] = 0
 
 
-class MarginPairProduct(AbstractClusterConstraint):
+class MarginPairProduct(_MarginCluster):
     """c_product = -q(-margin) / margin^2 <= 0, q(z) = z^2 - s z + p, on the two rightmost eigenvalues."""
 
-    margin: float
     name: ClassVar[str] = "pair_product"
-    single: ClassVar[str] = "margin"
-    cluster: ClassVar[str] = "slow"
-
-    @property
-    def scale(self) -> float:
-        return max(self.margin, 1e-12)
-
-    def from_invariants(self, s, p):
-        return margin_pair_constraints(s, p, self.margin)[1]
+    index: ClassVar[int] = 1
 
 
-class BoundPairProduct(AbstractClusterConstraint):
+class BoundPairProduct(_BoundCluster):
     """c_fast_product = (p - bound^2) / bound^2 <= 0 on the two largest eigenvalues (Jury test, with `BoundPairQ`)."""
 
-    bound: float
     name: ClassVar[str] = "fast_pair_product"
-    single: ClassVar[str] = "pole_magnitude"
-    cluster: ClassVar[str] = "fast"
-
-    def from_invariants(self, s, p):
-        return bound_pair_constraints(s, p, self.bound)[0]
+    index: ClassVar[int] = 0
 
 
-class BoundPairQ(AbstractClusterConstraint):
+class BoundPairQ(_BoundCluster):
     """c_fast_q = (bound |s| - bound^2 - p) / bound^2 <= 0 on the two largest eigenvalues."""
 
-    bound: float
     name: ClassVar[str] = "fast_pair_q"
-    single: ClassVar[str] = "pole_magnitude"
-    cluster: ClassVar[str] = "fast"
-
-    def from_invariants(self, s, p):
-        return bound_pair_constraints(s, p, self.bound)[1]
+    index: ClassVar[int] = 1
 
 
 #: Every constraint type by name, in the fixed order of the face method.
