@@ -590,6 +590,10 @@ def main():
             t = time.perf_counter()
             row = run_problem(name, order, method_limit=args.method_limit, hard_limit=args.hard_limit,
                               quick=args.quick)
+            # Every plant shape compiles its own programs and none is reused by a later plant: without this
+            # the executables of a hundred shapes exhaust the process's memory mappings (LLVM "Cannot
+            # allocate memory").
+            jax.clear_caches()
             row = {k: ("" if v is None else v) for k, v in row.items()}
             rows = [r for r in rows if (r["plant"], r["order"]) != (name, str(order))]
             rows.append({k: str(row.get(k, "")) for k in columns()})

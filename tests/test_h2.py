@@ -334,3 +334,20 @@ def test_recorded_iterates_are_the_runs_iterates_in_time_order(he1_static):
         ev = np.linalg.eigvals(np.asarray(closed_loop(problem, problem.gain(jnp.asarray(theta)))))
         assert ev.real.max() < -MARGIN
     assert min(np.max(np.abs(theta - d.theta)) for _, theta in trace) == 0.0
+
+
+def test_readme_statespace_example():
+    # The README's second example, as printed there: a second-order controller for two masses on springs given
+    # as a python-control StateSpace (inputs (w, u), outputs (z1, z2, y)). Its H2 norm (README: 1.5201) is
+    # recomputed by python-control on the closed loop assembled with numpy; D12 D_K D21 = 0 forces D_K = 0.
+    A = np.array([[0, 1, 0, 0], [-2, -0.1, 1, 0], [0, 0, 0, 1], [1, 0, -1, -0.1]])
+    sys = control.ss(A, [[0, 0], [0, 1], [0, 0], [1, 0]],
+                     [[0, 0, 1, 0], [0, 0, 0, 0], [0, 0, 1, 0]], [[0, 0], [0, 1], [0.1, 0]])
+    plant = jflex.Plant.from_statespace(sys, n_w=1, n_z=2)
+    design = jflex.h2_design(plant, order=2)
+    A_K, B_K, C_K, D_K = design.controller
+    assert design.converged, design.message
+    assert (A_K.shape, B_K.shape, C_K.shape, D_K.shape) == ((2, 2), (2, 1), (1, 2), (1, 1))
+    assert np.max(np.abs(D_K)) == 0.0
+    assert h2_python_control(plant, design.K, 2) == pytest.approx(design.h2_norm, rel=1e-8)
+    assert design.h2_norm == pytest.approx(1.5201, abs=5e-5)
