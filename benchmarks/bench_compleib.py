@@ -30,9 +30,9 @@ performance profile and the total times.
         [--plants HE1,NN2] [--orders 0,1] [--quick] [--budget-min 50] [--out DIR] [--redo] [--report]
 
 Writes (incrementally, one CSV row per plant and order; a rerun skips the rows already there)
-benchmarks/results/compleib.csv, compleib.md and compleib_profile.png. Runtime: about 40 s per
-problem on one CPU thread, nearly all of it jflex's compilation (once per plant shape); the full set
-(66 plants x 2 orders) takes about 1.5 h: --budget-min stops starting new problems (static first,
+benchmarks/results/compleib.csv, compleib.md and compleib_profile.png. Runtime: about 25 s per
+problem on one idle core, most of it jflex's compilation (once per plant shape); the full set
+(66 plants x 2 orders) takes about an hour: --budget-min stops starting new problems (static first,
 then k = 1) after that many minutes, and a rerun continues.
 """
 
