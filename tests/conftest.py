@@ -46,10 +46,22 @@ SHARED_WORKER = {
 }
 
 
+#: The groups that take longest (minutes of CPU each), started first: xdist hands the groups to the two workers in
+#: collection order, so the long ones at the front keep the last minutes from running on one worker alone.
+LONGEST_FIRST = ("default_designs", "paper_mu_runs", "test_reproduce_smoke", "test_sweep", "test_ltr_derivatives",
+                 "test_optimise", "test_h2", "test_tuning", "test_identification", "test_multimodel")
+
+
 def pytest_collection_modifyitems(config, items):
-    for item in items:
+    def group(item):
         module = item.module.__name__.rsplit(".", 1)[-1]
-        item.add_marker(pytest.mark.xdist_group(SHARED_WORKER.get(module, module)))
+        return SHARED_WORKER.get(module, module)
+
+    rank = {g: i for i, g in enumerate(LONGEST_FIRST)}
+    order = {id(item): i for i, item in enumerate(items)}
+    items.sort(key=lambda item: (rank.get(group(item), len(rank)), order[id(item)]))
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(group(item)))
 
 
 @pytest.fixture(scope="session")

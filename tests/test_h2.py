@@ -307,7 +307,7 @@ def test_h2_norm_driven_to_zero_is_a_global_minimum():
     J0 = J_scipy(-np.asarray(problem.gain(jnp.asarray(theta0))))
     assert ok and J0 > 1e-3
     assert d.converged and d.result == RESULTS.successful, d.message
-    assert d.stats["starts"] == 1 and d.spectral_abscissa <= -MARGIN
+    assert d.stats["starts"] == 1 and d.spectral_abscissa <= -MARGIN and "global minimum" in d.message
     assert 0.0 <= J_scipy(d.K) <= 1e-20 * J0 and d.h2_norm ** 2 <= 1e-20 * J0
 
 

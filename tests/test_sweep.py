@@ -228,32 +228,11 @@ def test_stiffness_scaling_speeds_up_the_plant(paper_mu_params):
     np.testing.assert_allclose(w4, 2.0 * w1, rtol=1e-8)
 
 
-def test_sharded_over_two_cpu_devices_equals_unsharded():
-    script = textwrap.dedent(
-        """
-        import jax, numpy as np, jflex
-        from jflex.batch import sweep
-        assert len(jax.devices()) == 2, jax.devices()
-        model = jflex.arm_model(jflex.ArmParams.paper_mu())
-        d = jflex.full_state_design(jflex.fast_subsystem(model, 0.0))
-        q2 = np.linspace(-2.0, 2.0, 5)  # odd size: the sharded batch is padded
-        both = sweep(model, q2, d)
-        one = sweep(model, q2, d, devices=jax.devices()[:1])
-        print(max(np.max(np.abs(both.sigma_min - one.sigma_min)), np.max(np.abs(both.damping - one.damping))))
-        """
-    )
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 " + env.get("XLA_FLAGS", "")
-    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
-    assert float(res.stdout.strip().splitlines()[-1]) < 1e-12
-
-
-def test_compensator_sweep_on_two_cpu_devices_does_not_hang():
-    # A compensator swept over 61 values of q2 (one padded chunk of 64) on two host devices: with
-    # jax.vmap per device the two devices' batched LAPACK calls deadlocked in XLA's CPU thread pool
-    # (0 % CPU, for as long as it was left); batch_map now maps the elements one after the other on
-    # each device there. The numbers equal the single-device vmapped sweep's to rounding.
+@pytest.fixture(scope="module")
+def two_device_sweeps():
+    """One subprocess with two host devices: the largest differences between the sweeps sharded over both
+    devices and on one, for the full-state design (5 values of q2, an odd size: the sharded batch is padded)
+    and for a compensator (61 values, one padded chunk of 64)."""
     script = textwrap.dedent(
         """
         import jax, numpy as np, jflex
@@ -261,13 +240,16 @@ def test_compensator_sweep_on_two_cpu_devices_does_not_hang():
         assert len(jax.devices()) == 2 and several_cpu_devices(), jax.devices()
         model = jflex.arm_model(jflex.ArmParams.paper_mu())
         plant = jflex.fast_subsystem(model, 0.0)
+        d = jflex.full_state_design(plant)
+        q2 = np.linspace(-2.0, 2.0, 5)
+        both, one = sweep(model, q2, d), sweep(model, q2, d, devices=jax.devices()[:1])
+        print(max(np.max(np.abs(both.sigma_min - one.sigma_min)), np.max(np.abs(both.damping - one.damping))))
         problem = jflex.design.paper_ltr_problem(plant, (1, 3))
         G, ok = jflex.stabilising_start(problem, target_abscissa=-0.05)
         assert ok
         gain = jflex.FastGain.compensator(G, problem.structure)
         q2 = np.linspace(-np.pi, np.pi, 61)
-        both = sweep(model, q2, gain)
-        one = sweep(model, q2, gain, devices=jax.devices()[:1])
+        both, one = sweep(model, q2, gain), sweep(model, q2, gain, devices=jax.devices()[:1])
         print(max(np.nanmax(np.abs(both.sigma_min - one.sigma_min)), np.nanmax(np.abs(both.damping - one.damping))))
         """
     )
@@ -275,7 +257,20 @@ def test_compensator_sweep_on_two_cpu_devices_does_not_hang():
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 " + env.get("XLA_FLAGS", "")
     res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert float(res.stdout.strip().splitlines()[-1]) < 1e-10
+    return [float(x) for x in res.stdout.strip().splitlines()[-2:]]
+
+
+def test_sharded_over_two_cpu_devices_equals_unsharded(two_device_sweeps):
+    # The full-state sweep sharded over two host devices equals the one-device sweep to rounding.
+    assert two_device_sweeps[0] < 1e-12
+
+
+def test_compensator_sweep_on_two_cpu_devices_does_not_hang(two_device_sweeps):
+    # A compensator swept over 61 values of q2 on two host devices: with jax.vmap per device the two devices'
+    # batched LAPACK calls deadlocked in XLA's CPU thread pool (0 % CPU, for as long as it was left);
+    # batch_map now maps the elements one after the other on each device there (the fixture's subprocess
+    # returns, within its 600 s limit). The numbers equal the single-device vmapped sweep's to rounding.
+    assert two_device_sweeps[1] < 1e-10
 
 
 def test_resumable_sweep(tmp_path, paper_mu_model, lqr0, full_state_sweep):

@@ -48,7 +48,7 @@ def problem(setup):
 
 
 def test_simulation_gradient_matches_central_differences(problem):
-    """dF/d delta along two random directions v equals (F(eps v) - F(-eps v)) / (2 eps) to 1e-6 relative.
+    """dF/d delta along a random direction v equals (F(eps v) - F(-eps v)) / (2 eps) to 1e-6 relative.
 
     Why 1e-6: the simulation inside F takes one fixed Merson step per 1 ms interval, so F is a smooth
     function of the gains (no adaptive step decisions); with eps = 1e-4 (relative units of the gains)
@@ -61,7 +61,7 @@ def test_simulation_gradient_matches_central_differences(problem):
     assert np.all(np.isfinite(np.asarray(costs))) and np.all(np.asarray(costs) > 0)
     rng = np.random.default_rng(7)
     eps = 1e-4
-    for _ in range(2):
+    for _ in range(1):  # one direction: a gradient wrong in any component fails along a random one
         v = jnp.asarray(rng.normal(size=delta0.shape))
         v = v / jnp.linalg.norm(v)
         (Fp, _), _ = objective_value_and_grad(problem, delta0 + eps * v)

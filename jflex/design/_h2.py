@@ -511,6 +511,8 @@ class H2Design(eqx.Module):
         """The result in words."""
         if self.result == RESULTS.no_stabilising_start:
             return RESULTS[self.result]
+        if self.converged and self.stats.get("note", "").startswith("J = 0"):
+            return f"converged: {self.stats['note']}; H2 norm {self.h2_norm:.3g}"
         return (f"{RESULTS[self.result]}; H2 norm {self.h2_norm:.6g}, KKT residual {self.kkt:.2e}, "
                 f"spectral abscissa {self.spectral_abscissa:.4g} (margin {self.margin:g})")
 

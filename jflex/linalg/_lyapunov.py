@@ -92,7 +92,6 @@ def _sign_lyapunov_iteration(A, Q):
     Returns (X, converged, sign_of_A).
     """
     n = A.shape[0]
-    eye = jnp.eye(n, dtype=A.dtype)
     tol = 10 * n * jnp.finfo(A.dtype).eps
 
     def cond(state):
