@@ -511,7 +511,7 @@ class H2Design(eqx.Module):
         """The result in words."""
         if self.result == RESULTS.no_stabilising_start:
             return RESULTS[self.result]
-        if self.converged and self.stats.get("note", "").startswith("J = 0"):
+        if self.converged and self.stats.get("note") == _ZERO_NOTE:
             return f"converged: {self.stats['note']}; H2 norm {self.h2_norm:.3g}"
         return (f"{RESULTS[self.result]}; H2 norm {self.h2_norm:.6g}, KKT residual {self.kkt:.2e}, "
                 f"spectral abscissa {self.spectral_abscissa:.4g} (margin {self.margin:g})")
@@ -522,6 +522,7 @@ H2_START_SCALE = 0.1
 #: A J at most this times the J of its start is zero to rounding: J >= 0 for every controller, so such a
 #: point is a global minimum (plants whose disturbance a controller can keep from z, e.g. AC1).
 H2_ZERO = float(np.finfo(float).eps)
+_ZERO_NOTE = "J = 0 to rounding: the disturbance does not reach z in closed loop (a global minimum)"
 
 
 def h2_design(
@@ -605,23 +606,21 @@ def h2_design(
                 # N N^T = 0 (the disturbance does not enter the loop): J = 0 for every stabilising
                 # controller, so this start is a global minimum.
                 record.update(cost=0.0, iterations=0)
-                runs.append(record)
                 best = (0.0, theta, 0.0)
-                break
-            mu0 = solver.mu0 * J0
-            st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
-                                      jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()),
-                                      on_chunk=None if trace is None else functools.partial(_record, trace, t0))
-            J = _cost(problems, st.G)
-            feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
-            record.update(cost=J if feasible else float("inf"), iterations=int(st.iterations))
-            iterations += int(st.iterations)
-            if feasible and np.isfinite(J) and (best is None or J < best[0]):
-                best = (J, st.G, H2_ZERO * J0)
-            if feasible and J <= H2_ZERO * J0:
-                runs.append(record)  # zero to rounding: a global minimum, no further start can do better
-                break
+            else:
+                mu0 = solver.mu0 * J0
+                st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
+                                          jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()),
+                                          on_chunk=None if trace is None else functools.partial(_record, trace, t0))
+                J = _cost(problems, st.G)
+                feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
+                record.update(cost=J if feasible else float("inf"), iterations=int(st.iterations))
+                iterations += int(st.iterations)
+                if feasible and np.isfinite(J) and (best is None or J < best[0]):
+                    best = (J, st.G, H2_ZERO * J0)
         runs.append(record)
+        if best is not None and best[0] <= best[2]:
+            break  # zero to rounding: a global minimum, no further start can do better
     stats = dict(runs=runs, starts=len(runs), tol=float(tol))
     if trace is not None:
         stats["iterates"] = trace
@@ -723,8 +722,7 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
         # J >= 0 everywhere: a stabilising point with J = 0 (to rounding) is a global minimum (the relative KKT
         # measure is undefined there; it is reported as 0).
         kkt = dict(kkt=0.0, stationarity=0.0, complementarity=0.0, multipliers={})
-        stats = dict(stats, note="J = 0 to rounding: the disturbance does not reach z in closed loop (a global "
-                                 "minimum)")
+        stats = dict(stats, note=_ZERO_NOTE)
         trustworthy = True
     else:
         kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
