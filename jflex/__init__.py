@@ -8,12 +8,20 @@ are re-exported here.
 
 Reproduces and extends Siciliano, Prasad and Calise, "Design of a Composite
 Controller for a Two-Link Flexible Manipulator". Importing jflex enables float64
-(``jax_enable_x64``): every public function computes and returns float64.
+(``jax_enable_x64``): every public function computes and returns float64, and turns on
+JAX's persistent compilation cache in the user's cache directory, so that a later process loads the
+programs an earlier one compiled (``JFLEX_CACHE_DIR`` moves it, ``JFLEX_CACHE_DIR=off`` turns it off;
+`compilation_cache_dir` says where it is).
 """
 
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
+
+from ._cache import compilation_cache_dir as compilation_cache_dir  # noqa: E402
+from ._cache import configure_compilation_cache as _configure_compilation_cache  # noqa: E402
+
+_configure_compilation_cache()  # JAX's persistent compilation cache, in the user's cache directory (jflex/_cache.py)
 
 from . import batch as batch  # noqa: E402
 from . import compleib as compleib  # noqa: E402
