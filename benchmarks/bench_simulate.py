@@ -37,7 +37,9 @@ import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
 
 import jflex  # noqa: E402
-import jflex.model._dynamics as _dyn  # noqa: E402  (its closed form against its autodiff reference)
+# TODO(public API): the autodiff-of-kinematics reference `_accelerations_autodiff` is not public;
+# export it (e.g. as `jflex.model.accelerations_autodiff`) and drop this private import.
+from jflex.model._dynamics import _accelerations_autodiff  # noqa: E402
 from jflex.control import fast_design, paper_controllers  # noqa: E402
 from jflex.report import write_csv  # noqa: E402
 from jflex.sim import simulate  # noqa: E402
@@ -83,13 +85,14 @@ def bench_batch(model, controller, batch, t_final):
 def bench_rhs(model, batch, n_evals=2000):
     """Cost of one right-hand-side evaluation inside compiled code (a fori_loop of n_evals
     dependent calls, so dispatch is excluded), single and vmapped over `batch` states:
-    the closed-form dynamics (`_accelerations`) vs the autodiff-of-kinematics reference."""
+    the closed-form dynamics (`jflex.model.accelerations`; its argument checks run at trace time
+    only) vs the autodiff-of-kinematics reference."""
     rng = np.random.default_rng(0)
     y1 = jnp.asarray(np.r_[0.1, -1.2, 0.01 * rng.normal(size=4), rng.normal(size=6), 0.0])
     ys = y1 + 0.01 * jnp.asarray(rng.normal(size=(batch, y1.size)))
     u = jnp.array([0.3, -0.2])
     out = {}
-    for name, acc in (("closed form", _dyn._accelerations), ("autodiff reference", _dyn._accelerations_autodiff)):
+    for name, acc in (("closed form", jflex.model.accelerations), ("autodiff reference", _accelerations_autodiff)):
         def field(y, acc=acc):
             return jnp.concatenate([y[6:12], acc(model, y[:6], y[6:12], u), (u @ y[6:8])[None]])
 

@@ -17,6 +17,10 @@ tip_error cost of `jflex.tune` (one fixed Merson step per 1 ms interval).
   RK45, rtol 1e-9, one call per interval, jflex's jitted right-hand side and
   controller sample), timed on the first ``--scipy-seconds`` and extrapolated
   linearly to 8 s; one forward-difference gradient is (24 + 1) such runs.
+  Not like for like: jflex's cost takes one fixed Merson step per interval,
+  the scipy loop adaptive RK45 steps to rtol 1e-9 / atol 1e-11 in each, so
+  the ratios to scipy include the difference in integration work and
+  accuracy, not only the gradient method (the table's notes say so).
 - to the same cost: experiments/tune_paper.py (`jflex.report.scipy_reference`).
 
 Usage: python benchmarks/bench_tune.py [--repeats 2] [--scipy-seconds 0.5]
@@ -129,13 +133,17 @@ def main(argv=None):
     scipy_run = stretch_s * 8.0 / args.scipy_seconds
     scipy_fd = scipy_run * (n_par + 1)
     print(f"scipy loop: {stretch_s:.2f} s for {args.scipy_seconds:g} s (first call {first:.1f} s) -> {scipy_run:.1f} s "
-          f"per 8 s run, one FD gradient {scipy_fd:.0f} s ({n_par + 1} runs)", flush=True)
+          f"per 8 s run, one FD gradient {scipy_fd:.0f} s ({n_par + 1} runs; adaptive RK45 at rtol 1e-9 against "
+          f"jflex's fixed-step Merson: not like for like)", flush=True)
     rows.append(dict(case="scipy solve_ivp loop, forward, 1 scenario", compile_s="", run_s=f"{scipy_run:.1f}",
-                     temp_MB="", note=f"timed on {args.scipy_seconds:g} s, extrapolated to 8 s"))
+                     temp_MB="", note=f"timed on {args.scipy_seconds:g} s, extrapolated to 8 s; adaptive RK45, "
+                                      f"rtol 1e-9 / atol 1e-11 (jflex: one fixed Merson step per interval)"))
     rows.append(dict(case="scipy finite-difference gradient, 1 scenario", compile_s="", run_s=f"{scipy_fd:.0f}",
-                     temp_MB="", note=f"({n_par} + 1) forward runs (extrapolated); {scipy_fd / r_g:.0f}x jflex's gradient"))
+                     temp_MB="", note=f"({n_par} + 1) forward runs (extrapolated); {scipy_fd / r_g:.0f}x jflex's gradient "
+                                      f"(fixed-step Merson against adaptive RK45 at rtol 1e-9: not like for like)"))
     rows.append(dict(case="scipy finite-difference gradient, 16 scenarios", compile_s="", run_s=f"{16 * scipy_fd:.0f}",
-                     temp_MB="", note=f"16 x the above (extrapolated); {16 * scipy_fd / r_v:.0f}x jflex's vmapped gradient"))
+                     temp_MB="", note=f"16 x the above (extrapolated); {16 * scipy_fd / r_v:.0f}x jflex's vmapped gradient "
+                                      f"(the same fixed-step against adaptive integration)"))
 
     os.makedirs(args.out, exist_ok=True)
     write_csv(os.path.join(args.out, "bench_tune.csv"), rows)
@@ -144,7 +152,9 @@ def main(argv=None):
         "",
         f"paper_mu arm, LTR composite output control (G: {n_par} entries), tip_error cost, Merson with one fixed "
         f"step per 1 ms interval. Machine: {platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__}, "
-        f"XLA_FLAGS={os.environ.get('XLA_FLAGS')}. Memory: XLA's temporary buffers of the compiled program.",
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS')}. Memory: XLA's temporary buffers of the compiled program. "
+        "The scipy rows integrate each interval with adaptive RK45 at rtol 1e-9 / atol 1e-11, jflex's cost with "
+        "one fixed Merson step: the ratios to scipy compare different integration work, not like with like.",
         "",
         "| case | compile (s) | run (s) | temp memory (MB) | note |",
         "|---|---|---|---|---|",

@@ -232,7 +232,9 @@ def test_stiffness_scaling_speeds_up_the_plant(paper_mu_params):
 def two_device_sweeps():
     """One subprocess with two host devices: the largest differences between the sweeps sharded over both
     devices and on one, for the full-state design (5 values of q2, an odd size: the sharded batch is padded)
-    and for a compensator (61 values, one padded chunk of 64)."""
+    and for a compensator (61 values, one padded chunk of 64). For the compensator also whether sigma_min and
+    the damping are non-finite at the same points on both (1 or 0) and how many are finite: the largest
+    difference is taken over the finite entries only, so a NaN on one side cannot pass unseen."""
     script = textwrap.dedent(
         """
         import jax, numpy as np, jflex
@@ -243,21 +245,31 @@ def two_device_sweeps():
         d = jflex.full_state_design(plant)
         q2 = np.linspace(-2.0, 2.0, 5)
         both, one = sweep(model, q2, d), sweep(model, q2, d, devices=jax.devices()[:1])
-        print(max(np.max(np.abs(both.sigma_min - one.sigma_min)), np.max(np.abs(both.damping - one.damping))))
+        # np.max of one array propagates a NaN (Python's max of two NaN-or-float values may drop it)
+        diff = np.concatenate([np.ravel(both.sigma_min - one.sigma_min), np.ravel(both.damping - one.damping)])
+        print(np.max(np.abs(diff)))
         problem = jflex.design.paper_ltr_problem(plant, (1, 3))
         G, ok = jflex.stabilising_start(problem, target_abscissa=-0.05)
         assert ok
         gain = jflex.FastGain.compensator(G, problem.structure)
         q2 = np.linspace(-np.pi, np.pi, 61)
         both, one = sweep(model, q2, gain), sweep(model, q2, gain, devices=jax.devices()[:1])
-        print(max(np.nanmax(np.abs(both.sigma_min - one.sigma_min)), np.nanmax(np.abs(both.damping - one.damping))))
+        a = np.concatenate([np.ravel(both.sigma_min), np.ravel(both.damping)])
+        b = np.concatenate([np.ravel(one.sigma_min), np.ravel(one.damping)])
+        finite = np.isfinite(a)
+        same_mask = bool(np.array_equal(finite, np.isfinite(b)))
+        print(float(np.max(np.abs(a[finite] - b[finite]))) if finite.any() else float("inf"))
+        print(int(same_mask))
+        print(int(finite.sum()), a.size)
         """
     )
     env = dict(os.environ)
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 " + env.get("XLA_FLAGS", "")
     res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
-    return [float(x) for x in res.stdout.strip().splitlines()[-2:]]
+    lines = res.stdout.strip().splitlines()[-4:]
+    n_finite, n_total = (int(x) for x in lines[3].split())
+    return [float(lines[0]), float(lines[1]), int(lines[2]), n_finite, n_total]
 
 
 def test_sharded_over_two_cpu_devices_equals_unsharded(two_device_sweeps):
@@ -269,8 +281,12 @@ def test_compensator_sweep_on_two_cpu_devices_does_not_hang(two_device_sweeps):
     # A compensator swept over 61 values of q2 on two host devices: with jax.vmap per device the two devices'
     # batched LAPACK calls deadlocked in XLA's CPU thread pool (0 % CPU, for as long as it was left);
     # batch_map now maps the elements one after the other on each device there (the fixture's subprocess
-    # returns, within its 600 s limit). The numbers equal the single-device vmapped sweep's to rounding.
-    assert two_device_sweeps[1] < 1e-10
+    # returns, within its 600 s limit). The numbers equal the single-device vmapped sweep's to rounding, with
+    # any non-finite entries at the same points on both, and the comparison covers finite entries at all.
+    worst, same_mask, n_finite, n_total = two_device_sweeps[1:]
+    assert same_mask == 1, "sigma_min or damping non-finite at different q2 on two devices and on one"
+    assert n_finite > 0, f"no finite sigma_min or damping among {n_total}"
+    assert worst < 1e-10
 
 
 def test_resumable_sweep(tmp_path, paper_mu_model, lqr0, full_state_sweep):

@@ -9,6 +9,8 @@ path differs only in which gain leaf is tuned), two tuning manoeuvres of T = 0.3
 heavier), the loop linearised at 2 points along each path.
 """
 
+import re
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -95,18 +97,33 @@ def test_tuning_lowers_the_cost_on_held_out_scenarios(tuned):
     assert np.all(train_ratio <= TRAIN_BOUND), f"tuning cost ratios after/before {train_ratio}"
 
 
-def test_tuning_result_is_honest(tuned):
+def test_tuning_result_is_honest(tuned, problem):
     """The returned controller is the best iterate, the constraint holds, and converged says what happened.
 
-    F of the returned controller is the history's minimum; with 4 iterations and gtol 1e-3 the gradient
-    norm is far above gtol (about 1 in relative units), so converged must be False and the message say so.
+    F of the returned controller is the history's minimum over its finite entries (an Adam step to a
+    non-finite cost is recorded as NaN and shrinks the step: as many NaNs as the message's shrinks, and the
+    start's F finite); with 4 iterations and gtol 1e-3 the point is far from stationary, so converged must be
+    False and the message say so. Stationarity is checked independently of tune's own gradient norm: a
+    central difference of F along a random unit direction v at the returned delta bounds |dF/d delta| from
+    below (|dF/d delta| >= |dF/d delta . v|), and must exceed gtol tenfold.
     """
     history = np.asarray(tuned.objective_history)
     assert history.shape == (ITERATIONS + 1,)
+    finite = np.isfinite(history)
+    match = re.search(r"Adam step shrunk (\d+)x", tuned.message)
+    assert finite[0] and int(np.sum(~finite)) == (int(match.group(1)) if match else 0), (history, tuned.message)
     expected_F = np.mean(np.log(np.asarray(tuned.cost_after)))  # the penalty is zero where the constraint holds
-    assert expected_F == pytest.approx(np.nanmin(history), rel=1e-12)
+    assert expected_F == pytest.approx(np.min(history[finite]), rel=1e-12)
     assert bool(tuned.stable) and np.all(np.asarray(tuned.stability_after) <= -SETTINGS.stability_margin)
-    assert tuned.grad_norm > 1e-3 and not tuned.converged
+    delta = jnp.asarray(tuned.delta)
+    v = jnp.asarray(np.random.default_rng(11).normal(size=delta.shape))
+    v = v / jnp.linalg.norm(v)
+    eps = 1e-4
+    (Fp, _), _ = objective_value_and_grad(problem, delta + eps * v)
+    (Fm, _), _ = objective_value_and_grad(problem, delta - eps * v)
+    assert 0.5 * (float(Fp) + float(Fm)) == pytest.approx(expected_F, rel=1e-6)  # the same F as tune's
+    assert abs(float(Fp) - float(Fm)) / (2 * eps) > 10 * 1e-3
+    assert not tuned.converged
     assert "budget" in tuned.message
     assert isinstance(tuned.controller, jflex.CompositeFullStateControl)
     assert not np.allclose(np.asarray(tuned.controller.fast.K), np.asarray(tuned.controller0.fast.K))
