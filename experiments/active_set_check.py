@@ -72,7 +72,7 @@ def main(argv=None):
     margin, bound = CANONICAL["margin"], BOUNDED_POLE_MAGNITUDE
     t0 = time.perf_counter()
     design = jflex.design_compensator(problem, margin=margin, max_pole_magnitude=bound, active_set=False)
-    print(f"design_compensator(active_set=False): J {design.cost:.8g}, KKT {design.grad_norm:.2e}, "
+    print(f"design_compensator(active_set=False): J {design.cost:.8g}, KKT {design.kkt:.2e}, "
           f"active {list(design.multipliers)}, {time.perf_counter() - t0:.1f} s")
     G = np.asarray(design.G)
     first, second = check_derivatives(problem, G, margin, bound)

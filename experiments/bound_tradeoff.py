@@ -78,7 +78,7 @@ def trace_bounds(system, obs, bounds, margin):
         e = compensator_entry(system, d, structure)
         last = d.history["active_set"]["rounds"][-1] if d.history.get("active_set", {}).get("rounds") else {}
         rows.append(dict(
-            obs=f"({obs[0]},{obs[1]})", bound=R, J=d.cost, kkt=d.grad_norm, converged=d.converged,
+            obs=f"({obs[0]},{obs[1]})", bound=R, J=d.cost, kkt=d.kkt, converged=d.converged,
             faces="+".join(last.get("active", [])),
             nu_margin=sum(v for k, v in last.get("multipliers", {}).items() if k not in BOUND_CONSTRAINTS),
             nu_bound=sum(v for k, v in last.get("multipliers", {}).items() if k in BOUND_CONSTRAINTS),

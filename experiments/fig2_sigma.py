@@ -24,7 +24,7 @@ def main():
     for path in write_fig2(out, section):
         print("wrote", path)
     for c in section["compensators"]:
-        print(c["obs_indices"], c.get("max_pole_magnitude"), "J", c["cost"], "kkt", c["grad_norm"],
+        print(c["obs_indices"], c.get("max_pole_magnitude"), "J", c["cost"], "kkt", c["kkt"],
               "damping", c.get("damping"), "sigma_min", c.get("sigma_min"), "at", c.get("sigma_min_frequency"),
               "GM", c.get("gain_margin_db"), "PM", c.get("phase_margin_deg"), "|", c["message"])
 

@@ -57,9 +57,10 @@ from .control import fast_design as fast_design  # noqa: E402
 from .control import fast_gain as fast_gain  # noqa: E402
 from .control import paper_controllers as paper_controllers  # noqa: E402
 from .control import reference_trajectory as reference_trajectory  # noqa: E402
-from .design import CompensatorDesign as CompensatorDesign  # noqa: E402
+from .design import Design as Design  # noqa: E402
+from .design import PoleBound as PoleBound  # noqa: E402
+from .design import StabilityMargin as StabilityMargin  # noqa: E402
 from .design import ControllerStructure as ControllerStructure  # noqa: E402
-from .design import H2Design as H2Design  # noqa: E402
 from .design import Plant as Plant  # noqa: E402
 from .design import h2_design as h2_design  # noqa: E402
 from .design import CompensatorStructure as CompensatorStructure  # noqa: E402

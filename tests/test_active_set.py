@@ -187,7 +187,7 @@ def test_bounded_design_reaches_a_kkt_point(paper_problem, bounded_design):
     phase = d.history["active_set"]
     assert phase["kept"] and phase["cost_after"] < phase["cost_before"]
     k = kkt_residual(paper_problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND)
-    assert k["kkt"] <= 1e-6 and d.grad_norm <= 1e-6
+    assert k["kkt"] <= 1e-6 and d.kkt <= 1e-6
     assert set(k["active"]) == set(BOTH) and min(k["multipliers"].values()) > 0
     ev = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, d.G)))
     assert -MARGIN - 1e-9 <= ev.real.max() <= -MARGIN * (1 - 1e-9)

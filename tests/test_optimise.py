@@ -83,7 +83,7 @@ def test_converged_flag_is_honest(default_design):
     # The message says whether the run converged.
     d = default_design
     assert ("NOT converged" in d.message) == (not d.converged)
-    assert np.isfinite(d.grad_norm) and d.iterations > 0
+    assert np.isfinite(d.kkt) and d.iterations > 0
 
 
 def test_kkt_residual_without_active_constraint_is_relative_stationarity(paper_problem, start):
@@ -150,7 +150,7 @@ def test_rho1_design_reaches_kkt_and_matches_moerder_calise(rho1_problem, rho1_d
     # the constraint and an unchanged J is no evidence of stationarity.
     d = rho1_design
     assert d.converged, d.message
-    assert d.grad_norm <= 1e-6
+    assert d.kkt <= 1e-6
     assert d.spectral_abscissa <= -MARGIN * (1 - 1e-9)
     _, _, history = moerder_calise(rho1_problem, start, margin=MARGIN, max_iterations=3000)
     assert abs(history[-1] - d.cost) / d.cost < 1e-4
@@ -287,7 +287,7 @@ def test_record_iterates_gives_one_timed_iterate_per_newton_iteration(paper_prob
 
 
 def test_design_result_defines_its_controller(paper_problem, default_design):
-    # `jflex sweep` passes the CompensatorDesign itself to `sweep`: the result must carry its
+    # `jflex sweep` passes the Design itself to `sweep`: the result must carry its
     # structure, and the controller built from it must have exactly the design's gain.
     from jflex.control import fast_gain
 

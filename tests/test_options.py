@@ -27,7 +27,10 @@ def test_adam_lowers_the_cost_and_does_not_claim_convergence(paper_problem, star
     """method="adam": 50 steps of one barrier stage from the stabilising start keep the margin (numpy) and
     lower J (scipy) to at most 0.6 of the start's (measured: 3400.2 -> 1754.4, 0.52; half that decrease,
     0.76, fails); they cannot reach the KKT tolerance (measured residual 4.9), so the result must say NOT
-    converged, with a KKT residual (jflex.kkt_residual) above 1e-6."""
+    converged. That the end point is no KKT point is checked without jflex's KKT code: the margin is
+    inactive there (abscissa -0.185, below twice the margin, so no multiplier), and the relative gradient
+    |G o grad J| / J by central differences of scipy's J (relative step 1e-5) is far above 1e-6 (measured
+    4.90)."""
     J0, _ = _scipy_cost_and_abscissa(paper_problem, start)
     d = jflex.design_compensator(paper_problem, "adam", start, steps_per_stage=50, mu_final=1e-2)
     J, alpha = _scipy_cost_and_abscissa(paper_problem, d.G)
@@ -35,7 +38,15 @@ def test_adam_lowers_the_cost_and_does_not_claim_convergence(paper_problem, star
     assert alpha <= -MARGIN
     assert J <= 0.6 * J0, (J, J0)
     assert abs(d.cost - J) <= 1e-8 * J
-    assert jflex.kkt_residual(paper_problem, d.G, margin=MARGIN)["kkt"] > 1e-6
+    assert alpha < -2 * MARGIN  # the margin inactive: stationarity alone decides
+    G, h = np.asarray(d.G), 1e-5
+    grad = np.zeros_like(G)
+    for idx in np.ndindex(G.shape):
+        E = np.zeros_like(G)
+        E[idx] = h * G[idx]
+        grad[idx] = (_scipy_cost_and_abscissa(paper_problem, G + E)[0]
+                     - _scipy_cost_and_abscissa(paper_problem, G - E)[0]) / (2 * h)
+    assert np.linalg.norm(grad) / J > 1e-6  # relative coordinates: the entries of G o grad J
     assert d.converged is False and "NOT converged" in d.message
 
 
@@ -52,3 +63,34 @@ def test_shifted_formulation_keeps_the_prescribed_stability(paper_problem, start
     assert alpha < -MARGIN, alpha
     assert J <= 0.3 * J0, (J, J0)
     assert abs(d.cost - J) <= 1e-8 * J
+
+
+def test_constraint_objects_are_the_keyword_constraints(paper_problem, start):
+    """``constraints=(StabilityMargin(0.01), PoleBound(1000))`` is the same design as ``margin=0.01,
+    max_pole_magnitude=1000``: the same gains bit for bit (30 barrier-Newton iterations from the same start;
+    the objects are the constraints the solver runs under, not a second path), and the result records
+    the bound."""
+    kw = dict(starts=1, polish=False, active_set=False, rho_continuation=False, max_iterations=30)
+    a = jflex.design_compensator(paper_problem, None, start, margin=MARGIN, max_pole_magnitude=1000.0, **kw)
+    b = jflex.design_compensator(paper_problem, None, start, constraints=(jflex.StabilityMargin(MARGIN),
+                                                                          jflex.PoleBound(1000.0)), **kw)
+    np.testing.assert_array_equal(np.asarray(a.G), np.asarray(b.G))
+    assert (b.margin, b.max_pole_magnitude, b.iterations) == (MARGIN, 1000.0, a.iterations)
+
+
+def test_entry_points_name_a_wrong_argument(paper_problem):
+    import pytest
+
+    s = jflex.paper_fast_subsystem()
+    with pytest.raises(ValueError, match="needs an LTRProblem, got tuple"):
+        jflex.design_compensator((s.A, s.B, s.C))
+    with pytest.raises(ValueError, match="use jflex.h2_design"):
+        jflex.design_compensator(jflex.compleib.load("HE1"))
+    with pytest.raises(ValueError, match="h2_problem_from_ltr"):
+        jflex.h2_design(paper_problem)
+    with pytest.raises(ValueError, match="must include a StabilityMargin"):
+        jflex.design_compensator(paper_problem, constraints=(jflex.PoleBound(1000.0),))
+    with pytest.raises(ValueError, match="not a design constraint"):
+        jflex.h2_design(jflex.compleib.load("HE1"), constraints=(jflex.StabilityMargin(1e-3), 5.0))
+    with pytest.raises(ValueError, match="not both"):
+        jflex.design_compensator(paper_problem, margin=0.02, constraints=jflex.StabilityMargin(0.01))

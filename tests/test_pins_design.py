@@ -180,3 +180,17 @@ def test_default_margin_only_design(default_designs, obs):
     kkt = jflex.kkt_residual(default_designs.problem(obs), d.G, margin=MARGIN)["kkt"]
     assert kkt > 1e-6
     assert "NOT converged" in d.message and f"relative KKT residual {kkt:.2e}" in d.message, d.message
+
+
+@pytest.mark.parametrize("obs", STRUCTURES, ids=IDS)
+def test_design_controller_closes_the_papers_loop(default_designs, obs):
+    """`Design.controller` (A_K, B_K, C_K, D_K) of the bounded design, closed around the printed plant as
+    x' = A x + B u, u = C_K x_K + D_K y, x_K' = A_K x_K + B_K y, is the closed loop of eq. (17, 20) built
+    here from N and P_w (`independent_loop`), entry by entry (to 1e-12 relative: the same products)."""
+    d = default_designs[obs, BOUND]
+    A_K, B_K, C_K, D_K = (np.asarray(x) for x in d.controller)
+    A, B, C = paper_plant()
+    closed = np.block([[A + B @ D_K @ C, B @ C_K], [B_K @ C, A_K]])
+    A_cl, _, _ = independent_loop(obs, d.N, d.P_w)
+    np.testing.assert_allclose(closed, A_cl, rtol=1e-12, atol=1e-12 * np.abs(A_cl).max())
+    assert np.all(D_K == 0) and D_K.shape == (2, 4)

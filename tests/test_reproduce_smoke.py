@@ -31,7 +31,7 @@ DESIGN = {"open_loop_frequencies", "lqr", "compensators", "wall_time_s"}
 LQR = {"K_Pf", "K_Df", "K_Pf_paper", "K_Df_paper", "damping", "damping_paper", "natural_frequencies", "sigma_min",
        "sigma_min_frequency", "sigma_min_paper_bound"}
 COMPENSATOR = {
-    "obs_indices", "rho", "formulation", "stability_margin", "max_pole_magnitude", "N", "P_w", "cost", "grad_norm",
+    "obs_indices", "rho", "formulation", "margin", "max_pole_magnitude", "N", "P_w", "cost", "kkt",
     "converged", "result", "message", "method", "iterations", "wall_time_s", "spectral_abscissa", "max_pole",
     "multipliers",
     "cost_check", "moerder_calise", "paper",

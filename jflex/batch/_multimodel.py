@@ -196,7 +196,7 @@ def gain_schedule(
         params: the arm.
         q2_grid: 1-D grid of q2 (rad), finite.
         start: the warm start, normally the q2 = 0 compensator design (a
-            `CompensatorDesign`, a compensator `jflex.FastGain`, or a gain G with ``structure``).
+            `jflex.Design`, a compensator `jflex.FastGain`, or a gain G with ``structure``).
         structure: the `CompensatorStructure` if ``start`` does not carry it.
         rho: the LTR control weight (eq. 26).
         margin: the stability margin of the canonical problem (fast time scale).

@@ -457,7 +457,7 @@ def sweep(
             is closed with the design at every q2.
         q2_grid: 1-D array of joint-2 angles, rad (finite).
         design: the fixed fast gain: a `jflex.FastGain`, or what `jflex.fast_gain`
-            makes one from (a `FullStateDesign`, a `CompensatorDesign`, a gain
+            makes one from (a `FullStateDesign`, a `jflex.Design`, a gain
             array with ``structure``).
         structure: the `CompensatorStructure` if the design does not carry it.
         nominal_q2: the configuration the design must stabilise (checked eagerly).
@@ -600,7 +600,7 @@ def nominal_designs(params: ArmParams | None = None, *, obs_indices=None, progre
     LTR problem (rho = 1e-6) of that plant and that LQR gain.
 
     Returns:
-        {"full_state": FullStateDesign, "compensator": CompensatorDesign}.
+        {"full_state": FullStateDesign, "compensator": Design}.
     """
     from ..design import design_compensator, full_state_design, paper_ltr_problem
 

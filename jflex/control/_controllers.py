@@ -272,7 +272,7 @@ class CompositeOutputControl(AbstractController):
         slow: the `SlowControl`.
         fast: the compensator `FastGain` (G = [N P_w] with N (p, 4), P_w (p, 2), and
             its `CompensatorStructure` giving H0, P0 of eq. 18-19); a
-            `CompensatorDesign` is converted with `fast_gain`.
+            `jflex.Design` is converted with `fast_gain`.
         Ad, Bd: the discretised compensator w_{k+1} = Ad w_k + Bd z_f,k (None until
             `discretise` is called; `jflex.simulate` calls it).
         dt: the sampling period Ad and Bd were computed for (static; None before).

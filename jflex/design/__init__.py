@@ -62,7 +62,8 @@ from ._optimise import FORMULATIONS as FORMULATIONS
 from ._optimise import KKT_TOLERANCE as KKT_TOLERANCE
 from ._optimise import METHODS as METHODS
 from ._optimise import POLISH_OPTIONS as POLISH_OPTIONS
-from ._optimise import CompensatorDesign as CompensatorDesign
+from ._solution import Design as Design
+from ._optimise import ltr_controller as ltr_controller
 from ._optimise import Objective as Objective
 from ._optimise import barrier_newton_run as barrier_newton_run
 from ._optimise import design_compensator as design_compensator
@@ -112,7 +113,6 @@ from ._robustness import margins_from_sigma as margins_from_sigma
 from ._robustness import min_sigma_over_frequency as min_sigma_over_frequency
 from ._robustness import return_difference_sigma as return_difference_sigma
 from ._h2 import ControllerStructure as ControllerStructure
-from ._h2 import H2Design as H2Design
 from ._h2 import H2Problem as H2Problem
 from ._h2 import h2_cost as h2_cost
 from ._h2 import h2_derivatives as h2_derivatives

@@ -385,6 +385,42 @@ class SpectralConstraints(eqx.Module):
     def get(self, name: str) -> AbstractSpectralConstraint:
         return make_constraint(name, self.margin, self.max_pole_magnitude)
 
+    @classmethod
+    def from_objects(cls, constraints) -> "SpectralConstraints":
+        """The constraint set of a design from the constraint objects a user gives (``constraints=`` of
+        `jflex.design_compensator` and `jflex.h2_design`).
+
+        Arguments:
+            constraints: a `StabilityMargin` (required, once), optionally a `PoleBound` (at most once),
+                alone or in a list or tuple.
+
+        Returns:
+            The `SpectralConstraints`.
+
+        Raises:
+            ValueError: an object that is not one of these, a repeated kind, or no `StabilityMargin`.
+        """
+        objs = (constraints,) if isinstance(constraints, AbstractSpectralConstraint) else constraints
+        if not isinstance(objs, (list, tuple)):
+            raise ValueError("constraints must be a StabilityMargin, a PoleBound or a list of them, got "
+                             f"{type(constraints).__name__}")
+        margin, bound = None, None
+        for c in objs:
+            if isinstance(c, StabilityMargin):
+                if margin is not None:
+                    raise ValueError("constraints: StabilityMargin given twice")
+                margin = c.margin
+            elif isinstance(c, PoleBound):
+                if bound is not None:
+                    raise ValueError("constraints: PoleBound given twice")
+                bound = c.bound
+            else:
+                raise ValueError(f"constraints: {type(c).__name__} is not a design constraint (StabilityMargin, "
+                                 "PoleBound)")
+        if margin is None:
+            raise ValueError("constraints must include a StabilityMargin (a design needs a stable loop)")
+        return cls(float(margin), None if bound is None else float(bound))
+
     def is_feasible(self, lam, rtol: float = 0.0, *, margin: bool = True):
         """The feasibility test: alpha < -margin and max |lambda| < bound; with ``rtol`` > 0 the tolerant
         form alpha <= -margin (1 - rtol), max |lambda| <= bound (1 + rtol). ``margin=False`` tests the bound

@@ -51,7 +51,7 @@ from ._ltr import LTRProblem, closed_loop
 from ._ltr_derivatives import derivatives, eigen_factor
 from ._optimise import kkt_from_gradients
 from ._plant import Plant
-from ._solution import RESULTS
+from ._solution import RESULTS, ZERO_NOTE, Design
 
 
 # --------------------------------------------------------------------------- structure
@@ -421,11 +421,16 @@ def _stabilise_theta_model(problems, c):
     return model
 
 
+def _gain(problem, theta) -> np.ndarray:
+    """G(theta) by numpy (no JAX dispatch)."""
+    f = np.asarray
+    return (f(problem.offset) + f(problem.basis) @ np.asarray(theta, dtype=float)).reshape(problem.n_gains)
+
+
 def _poles(problem, theta):
     """The closed-loop eigenvalues at theta, by numpy (feasibility tests only; no JAX dispatch)."""
     f = np.asarray
-    G = (f(problem.offset) + f(problem.basis) @ np.asarray(theta, dtype=float)).reshape(problem.n_gains)
-    return np.linalg.eigvals(f(problem.A_aug) - f(problem.B_aug) @ G @ f(problem.C_aug))
+    return np.linalg.eigvals(f(problem.A_aug) - f(problem.B_aug) @ _gain(problem, theta) @ f(problem.C_aug))
 
 
 @eqx.filter_jit
@@ -467,62 +472,11 @@ def _stabilise_theta(problems, theta, target, *, max_stages=60, inner=25):
 # --------------------------------------------------------------------------- result and design
 
 
-class H2Design(eqx.Module):
-    """The result of `h2_design`.
-
-    Attributes:
-        h2_norm: ||T_zw||_2 of the closed loop (not its square); for several plants, the square root of
-            the sum of the squared norms. inf where no stabilising controller was found.
-        controller: (A_K, B_K, C_K, D_K), u = C_K x_K + D_K y, dx_K/dt = A_K x_K + B_K y (A_K, B_K, C_K
-            empty for order 0).
-        K: [[D_K, C_K], [B_K, A_K]].
-        theta: the free parameters.
-        converged: result == RESULTS.successful.
-        result: a `RESULTS` item.
-        kkt: the relative KKT residual (in theta, relative coordinates), stationarity and complementarity.
-        multipliers: the multipliers of the active spectral constraints.
-        spectral_abscissa: the largest real part of the closed-loop poles (over the plants).
-        h2_norm_check: the H2 norm recomputed by the matrix-sign-function Lyapunov solver.
-        iterations: barrier-Newton iterations over all starts.
-        wall_time_s: the time of the whole call.
-        stats: per start: its start's abscissa, whether it was stabilised, its end J and iterations.
-    """
-
-    h2_norm: float
-    controller: tuple
-    K: Any
-    theta: Any
-    converged: bool
-    result: RESULTS
-    kkt: float
-    stationarity: float
-    complementarity: float
-    multipliers: dict
-    spectral_abscissa: float
-    h2_norm_check: float
-    iterations: int
-    wall_time_s: float
-    margin: float
-    order: int
-    stats: dict = eqx.field(default_factory=dict)
-
-    @property
-    def message(self) -> str:
-        """The result in words."""
-        if self.result == RESULTS.no_stabilising_start:
-            return RESULTS[self.result]
-        if self.converged and self.stats.get("note") == _ZERO_NOTE:
-            return f"converged: {self.stats['note']}; H2 norm {self.h2_norm:.3g}"
-        return (f"{RESULTS[self.result]}; H2 norm {self.h2_norm:.6g}, KKT residual {self.kkt:.2e}, "
-                f"spectral abscissa {self.spectral_abscissa:.4g} (margin {self.margin:g})")
-
-
 H2_DEFAULT_STARTS = 3
 H2_START_SCALE = 0.1
 #: A J at most this times the J of its start is zero to rounding: J >= 0 for every controller, so such a
 #: point is a global minimum (plants whose disturbance a controller can keep from z, e.g. AC1).
 H2_ZERO = float(np.finfo(float).eps)
-_ZERO_NOTE = "J = 0 to rounding: the disturbance does not reach z in closed loop (a global minimum)"
 
 
 def h2_design(
@@ -538,7 +492,8 @@ def h2_design(
     solver: BarrierNewton | None = None,
     tol: float = 1e-6,
     record_iterates: bool = False,
-) -> H2Design:
+    constraints=None,
+) -> Design:
     """A fixed-order H2 controller: minimise ||T_zw||_2 subject to the spectral constraints.
 
     minimise sum_i ||T_zw,i(K)||_2^2 over the free entries of K, subject to alpha(A_c,i) <= -margin (and
@@ -547,8 +502,9 @@ def h2_design(
     lowest end point is kept and certified by its KKT residual.
 
     Arguments:
-        plant: a `Plant`, or a sequence of plants with the same n_u and n_y (one controller for all:
-            the multi-model design).
+        plant: a `Plant` or an `H2Problem` (e.g. the paper's LTR problem, `h2_problem_from_ltr`), or a
+            list of them with the same gain shape and free parameters (one controller for all: the
+            multi-model design). ``order`` and ``structure`` apply to the plants, not to a problem.
         order: the controller order k >= 0.
         margin: the stability margin (> 0): every closed-loop pole with Re lambda <= -margin.
         max_pole_magnitude: optional bound on every closed-loop |lambda|.
@@ -562,9 +518,12 @@ def h2_design(
             (seconds since the call began, theta) pairs: the solver runs in compiled chunks, and an
             iterate's time is its chunk's time shared evenly over the chunk's iterations (for measuring
             the time to a value; the points inside a barrier stage are feasible, not minimisers).
+        constraints: the constraints as objects, in place of ``margin`` and ``max_pole_magnitude``: a
+            `jflex.StabilityMargin` and optionally a `jflex.PoleBound`.
 
     Returns:
-        An `H2Design`. A J zero to rounding (at most `H2_ZERO` times its start's J, by both Lyapunov
+        A `jflex.Design` (``h2_norm`` the norm, not its square; for several plants the square root of
+        the sum of the squared norms). A J zero to rounding (at most `H2_ZERO` times its start's J, by both Lyapunov
         solvers) is a global minimum (J >= 0): converged, and no further start is run. ``converged`` False
         with ``result`` saying why: no start could be stabilised
         (``no_stabilising_start``: no controller of this order with the margin was found), or the end
@@ -578,6 +537,11 @@ def h2_design(
     """
     t0 = time.perf_counter()
     problems = _check_plants(plant, order, structure)
+    if constraints is not None:
+        if margin != 1e-3 or max_pole_magnitude is not None:
+            raise ValueError("give constraints= or margin= / max_pole_magnitude=, not both")
+        spectral = SpectralConstraints.from_objects(constraints)
+        margin, max_pole_magnitude = spectral.margin, spectral.max_pole_magnitude
     margin = check_option("margin", margin, lower=0.0, strict_lower=True)
     starts = check_option("starts", starts, lower=1, integer=True)
     tol = check_option("tol", tol, lower=0.0, strict_lower=True)
@@ -593,7 +557,7 @@ def h2_design(
         stats = dict(runs=[dict(stabilised=_abscissa(problems, theta) <= -margin)], starts=1, tol=float(tol),
                      note="no free parameter: D11 + D12 D_K D21 = 0 and the structure fix the controller")
         if not stats["runs"][0]["stabilised"] or not _inside_bound(problems, theta, max_pole_magnitude):
-            return _not_stabilised(first, 0, t0, margin, stats)
+            return _not_stabilised(first, 0, t0, margin, max_pole_magnitude, stats)
         return _finalise_h2(problems, theta, constraints, tol, 0, t0, margin, stats)
 
     runs, iterations, best = [], 0, None
@@ -625,7 +589,7 @@ def h2_design(
     if trace is not None:
         stats["iterates"] = trace
     if best is None:
-        return _not_stabilised(first, iterations, t0, margin, stats)
+        return _not_stabilised(first, iterations, t0, margin, max_pole_magnitude, stats)
     return _finalise_h2(problems, best[1], constraints, tol, iterations, t0, margin, stats, zero=best[2])
 
 
@@ -638,11 +602,13 @@ def _record(trace, t0, began, thetas, ran):
         trace.append((began - t0 + (i + 1) / len(thetas) * (end - began), theta))
 
 
-def _not_stabilised(first, iterations, t0, margin, stats):
-    nan = float("nan")
-    return H2Design(float("inf"), (), None, None, False, RESULTS.no_stabilising_start, float("inf"), nan, nan, {},
-                    nan, nan, int(iterations), time.perf_counter() - t0, float(margin), int(first.structure.order),
-                    stats)
+def _not_stabilised(first, iterations, t0, margin, max_pole_magnitude, stats):
+    nan, inf = float("nan"), float("inf")
+    return Design(cost=inf, h2_norm=inf, controller=(), theta=None, G=None, kkt=inf, stationarity=nan,
+                  complementarity=nan, multipliers={}, active=(), converged=False,
+                  result=RESULTS.no_stabilising_start, iterations=int(iterations), wall_time_s=time.perf_counter() - t0,
+                  spectral_abscissa=nan, max_pole=nan, margin=float(margin), max_pole_magnitude=max_pole_magnitude,
+                  method="barrier-newton", stats=stats, structure=first.structure)
 
 
 def _starts(problems, K0, starts, seed, margin, max_pole_magnitude):
@@ -687,10 +653,18 @@ def h2_starts(
 
 
 def _check_plants(plant, order, structure):
-    plants = (plant,) if isinstance(plant, Plant) else tuple(plant)
-    if not plants or not all(isinstance(p, Plant) for p in plants):
-        raise ValueError("h2_design needs a jflex.Plant or a non-empty sequence of them")
-    problems = tuple(h2_problem(p, order, structure=structure) for p in plants)
+    """The `H2Problem` of each plant given (a `Plant`, an `H2Problem`, or a non-empty sequence of either)."""
+    if isinstance(plant, LTRProblem):
+        raise ValueError("h2_design got an LTRProblem: give jflex.design.h2_problem_from_ltr(problem), or call "
+                         "jflex.design_compensator(problem)")
+    plants = (plant,) if isinstance(plant, (Plant, H2Problem)) else tuple(plant) if isinstance(
+        plant, (list, tuple)) else None
+    if not plants or not all(isinstance(p, (Plant, H2Problem)) for p in plants):
+        raise ValueError(f"h2_design needs a jflex.Plant, a jflex.design.H2Problem or a non-empty list of them, got "
+                         f"{type(plant).__name__}")
+    if structure is not None and any(isinstance(p, H2Problem) for p in plants):
+        raise ValueError("h2_design: an H2Problem carries its structure; structure= is for a Plant")
+    problems = tuple(p if isinstance(p, H2Problem) else h2_problem(p, order, structure=structure) for p in plants)
     shapes = {(p.n_gains, p.n_parameters) for p in problems}
     if len(shapes) != 1 or any(not np.allclose(p.basis, problems[0].basis) for p in problems):
         raise ValueError("h2_design: the plants must have the same n_u, n_y and the same free parameters")
@@ -705,7 +679,7 @@ def _inside_bound(problems, theta, bound):
 
 
 def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stats, zero=0.0):
-    """The `H2Design` at theta: independent cost check and the KKT certificate in theta; a J (by both
+    """The `Design` at theta: independent cost check and the KKT certificate in theta; a J (by both
     Lyapunov solvers) at most ``zero`` is a global minimum (`H2_ZERO`)."""
     first = problems[0]
     theta = jnp.asarray(theta)
@@ -722,7 +696,7 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
         # J >= 0 everywhere: a stabilising point with J = 0 (to rounding) is a global minimum (the relative KKT
         # measure is undefined there; it is reported as 0).
         kkt = dict(kkt=0.0, stationarity=0.0, complementarity=0.0, multipliers={})
-        stats = dict(stats, note=_ZERO_NOTE)
+        stats = dict(stats, note=ZERO_NOTE)
         trustworthy = True
     else:
         kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
@@ -730,9 +704,14 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
     converged = trustworthy and kkt["kkt"] <= tol
     result = (RESULTS.successful if converged else RESULTS.untrustworthy_cost if not trustworthy
               else RESULTS.not_stationary)
-    K = -np.asarray(first.gain(theta))
+    G = _gain(first, theta)
+    K = -G
     controller = tuple(np.asarray(x) for x in first.structure.split(K)) if first.structure is not None else ()
-    return H2Design(float(np.sqrt(J)), controller, K, np.asarray(theta), bool(converged), result, kkt["kkt"],
-                    kkt["stationarity"], kkt["complementarity"], kkt["multipliers"], alpha,
-                    float(np.sqrt(max(J_sign, 0.0))), int(iterations), time.perf_counter() - t0, float(margin),
-                    int(first.structure.order) if first.structure is not None else 0, stats)
+    poles = np.concatenate([_poles(p, theta) for p in problems])
+    return Design(cost=J, h2_norm=float(np.sqrt(J)), controller=controller, theta=np.asarray(theta), G=G,
+                  kkt=kkt["kkt"], stationarity=kkt["stationarity"], complementarity=kkt["complementarity"],
+                  multipliers=kkt["multipliers"], active=tuple(kkt.get("active", ())), converged=bool(converged),
+                  result=result, iterations=int(iterations), wall_time_s=time.perf_counter() - t0,
+                  spectral_abscissa=alpha, max_pole=float(np.max(np.abs(poles))), margin=float(margin),
+                  max_pole_magnitude=constraints.max_pole_magnitude, cost_check=dict(cost=J, cost_sign=J_sign),
+                  method="barrier-newton", stats=stats, structure=first.structure)

@@ -61,7 +61,7 @@ from ._barrier_newton import (  # noqa: F401
 from ._iterate import HOST_LOOP_CHUNK  # noqa: F401
 from ._moerder_calise import MoerderCalise, moerder_calise, moerder_calise_fixed_point_test  # noqa: F401
 from ._optax_solver import OptaxSolver
-from ._solution import RESULTS, CompensatorDesign
+from ._solution import RESULTS, Design
 from ._starts import (  # noqa: F401
     DEFAULT_STARTS,
     START_SPREAD,
@@ -187,7 +187,7 @@ def kkt_from_gradients(x, grad, J: float, active) -> dict:
 
 def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, iterations, t0, tol, events, history,
               runs=1):
-    """The `CompensatorDesign` at G: the feasibility test, the independent cost check and the KKT certificate."""
+    """The `Design` at G: the feasibility test, the independent cost check and the KKT certificate."""
     G = jnp.asarray(G)
     N, P_w = problem.structure.split(G)
     ev = np.linalg.eigvals(np.asarray(closed_loop(problem, G)))
@@ -208,16 +208,34 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
     converged = feasible and trustworthy and kkt["kkt"] <= tol
     result = (RESULTS.successful if converged else RESULTS.infeasible if not feasible
               else RESULTS.untrustworthy_cost if not trustworthy else RESULTS.not_stationary)
-    return CompensatorDesign(
-        N=N, P_w=P_w, G=G, cost=float(cost), grad_norm=float(kkt["kkt"]), stationarity=float(kkt["stationarity"]),
-        complementarity=float(kkt["complementarity"]),
-        iterations=int(iterations), wall_time_s=time.perf_counter() - t0, converged=bool(converged),
-        method=method, formulation=formulation, stability_margin=float(margin),
-        max_pole_magnitude=max_pole_magnitude, rho=float(problem.rho), spectral_abscissa=alpha, max_pole=rad,
-        multipliers=kkt["multipliers"], cost_check=check, result=result, history=history,
+    return Design(
+        cost=float(cost), h2_norm=float(np.sqrt(cost)), controller=ltr_controller(problem.structure, N, P_w),
+        theta=np.asarray(G).ravel(), G=G, kkt=float(kkt["kkt"]), stationarity=float(kkt["stationarity"]),
+        complementarity=float(kkt["complementarity"]), multipliers=kkt["multipliers"], active=tuple(kkt["active"]),
+        converged=bool(converged), result=result, iterations=int(iterations), wall_time_s=time.perf_counter() - t0,
+        spectral_abscissa=alpha, max_pole=rad, margin=float(margin), max_pole_magnitude=max_pole_magnitude,
+        cost_check=check, method=method, formulation=formulation, rho=float(problem.rho), history=history,
         stats=dict(iterations=int(iterations), runs=int(runs), tol=float(tol), active=list(kkt["active"])),
         events=tuple(events), structure=problem.structure,
     )
+
+
+def ltr_controller(structure, N, P_w) -> tuple:
+    """(A_K, B_K, C_K, D_K) of the paper's compensator (eq. 17-19) with gains N, P_w.
+
+    dz/dt = (P0 - P_w H0) z - N y, u_f = -H0 z in the convention u = C_K x_K + D_K y, dx_K/dt = A_K x_K + B_K y
+    (`jflex.ControllerStructure.observer_canonical` is the same controller as a structure).
+
+    Arguments:
+        structure: the `CompensatorStructure`.
+        N, P_w: the gains (p x r, p x m).
+
+    Returns:
+        (A_K, B_K, C_K, D_K) as numpy arrays.
+    """
+    H0, P0 = np.asarray(structure.H0()), np.asarray(structure.P0())
+    N, P_w = np.asarray(N), np.asarray(P_w)
+    return P0 - P_w @ H0, -N, -H0, np.zeros((H0.shape[0], N.shape[1]))
 
 
 # --------------------------------------------------------------------------- methods
@@ -359,8 +377,9 @@ def design_compensator(
     polish: bool | None = None,
     active_set: bool | None = None,
     record_iterates: bool = False,
+    constraints=None,
     **options,
-) -> CompensatorDesign:
+) -> Design:
     """Design the fixed-order LTR compensator (paper Section 3).
 
     Arguments:
@@ -448,16 +467,28 @@ def design_compensator(
             (for time-to-target benchmarks; the costs are not evaluated during
             the run). The loop runs `HOST_LOOP_CHUNK` iterations per compiled
             call; each iterate gets its share of its chunk's wall time.
+        constraints: the constraints as objects, in place of ``margin`` and ``max_pole_magnitude``: a
+            `jflex.StabilityMargin` and optionally a `jflex.PoleBound`, e.g.
+            ``(StabilityMargin(0.01), PoleBound(1000.0))``.
         options: method options (mu0, mu_factor, mu_final, inner_tol,
             max_inner, max_iterations for the interior point; steps_per_stage,
             learning_rate for optax; max_iterations for Moerder-Calise).
 
     Returns:
-        A `CompensatorDesign` with its status ``result`` (`RESULTS`); ``converged`` is False (and
+        A `jflex.Design` with its status ``result`` (`RESULTS`); ``converged`` is False (and
         ``message``, `design_message`, says why) unless a feasible KKT point within ``tol`` was reached
         with a cost that an independent solve confirms.
     """
     t0 = time.perf_counter()
+    if not isinstance(problem, LTRProblem):
+        hint = (" (an H2Problem or a Plant: use jflex.h2_design)" if type(problem).__name__ in ("H2Problem", "Plant")
+                else " (build one with jflex.ltr_problem(A, B, C, K, obs_indices, rho))")
+        raise ValueError(f"design_compensator needs an LTRProblem, got {type(problem).__name__}{hint}")
+    if constraints is not None:
+        if margin != 0.01 or max_pole_magnitude is not None:
+            raise ValueError("give constraints= or margin= / max_pole_magnitude=, not both")
+        spectral = SpectralConstraints.from_objects(constraints)
+        margin, max_pole_magnitude = spectral.margin, spectral.max_pole_magnitude
     margin = check_option("margin", margin, lower=0.0)
     tol = check_option("tol", tol, lower=0.0, strict_lower=True)
     if max_pole_magnitude is not None:

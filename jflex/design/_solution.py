@@ -16,7 +16,7 @@ import numpy as np
 
 
 class RESULTS(eqx.Enumeration):
-    """How a design ended (`CompensatorDesign.result`); ``RESULTS[r]`` is the sentence."""
+    """How a design ended (`Design.result`); ``RESULTS[r]`` is the sentence."""
 
     successful = "converged: a feasible KKT point within the tolerance, with a confirmed cost"
     not_stationary = "NOT converged: the relative KKT residual is above the tolerance"
@@ -33,61 +33,100 @@ class RUN_RESULTS(eqx.Enumeration):
     nonfinite = "the objective became non-finite"
 
 
-class CompensatorDesign(eqx.Module):
-    """Result of `design_compensator` (and of `jflex.design.solve`).
+class Design(eqx.Module):
+    """The result of every fixed-order design: `jflex.design_compensator` (the paper's LTR problem, Section 3,
+    eq. 21-23) and `jflex.h2_design` (any plant in LFT form) alike.
+
+    The controller of order k closes the loop as dx_K/dt = A_K x_K + B_K y, u = C_K x_K + D_K y; in the
+    sign convention of the paper's compensator problem its gain is G = -K, K = [[D_K, C_K], [B_K, A_K]]
+    (for the LTR problem G is the paper's [N P_w], eq. 17c).
 
     Attributes:
-        N, P_w: the compensator gains (p x r, p x m) of eq. (17c).
-        G: [N P_w].
-        result: a `RESULTS` item (``RESULTS[result]`` in words); ``converged`` is result == successful.
-        cost: J(G) of eq. (21) with the paper's X0~ (unshifted, for every formulation),
-            checked by an independent Lyapunov solve (see ``cost_check``).
-        grad_norm: the relative KKT residual of `kkt_residual`: stationarity
-            |G o (grad J + nu grad c)| / J and complementarity nu |c| / J
-            (|G o grad J| / J when no constraint is near its bound).
-        stationarity: |G o grad J| / J.
-        complementarity: sum nu_i |c_i| / J at the multipliers of ``grad_norm``.
-        iterations: iterations of all runs.
-        wall_time_s: wall-clock time of the call (including compilation).
-        converged: whether grad_norm <= tol with a feasible G and a confirmed cost.
-        method, formulation, stability_margin, max_pole_magnitude, rho.
-        spectral_abscissa: max Re lambda(A_c).
+        cost: J, the design's cost: the squared closed-loop H2 norm (for the LTR problem J of eq. 21 with
+            the paper's X0~, unshifted in every formulation), confirmed by an independent Lyapunov solve
+            (``cost_check``); inf where no stabilising start was found.
+        h2_norm: sqrt(J).
+        controller: (A_K, B_K, C_K, D_K).
+        theta: the free parameters (flat): vec G = g0 + E theta for an H2 problem, vec G itself for the
+            LTR problem.
+        G: the gain in the paper's convention (G = -K; [N P_w] for the LTR problem).
+        kkt: the relative KKT residual, the certificate of ``converged`` (`jflex.design.kkt_from_gradients`):
+            max(|x o (grad J + sum_i nu_i grad c_i)| / J, sum_i nu_i |c_i| / J) at the best multipliers nu >= 0.
+        stationarity: |x o grad J| / J (no multiplier).
+        complementarity: sum_i nu_i |c_i| / J at the multipliers of ``kkt``.
+        multipliers: {constraint name: nu} of the constraints near their bound.
+        active: the names of the constraints the certificate considered.
+        converged: ``result == RESULTS.successful``: a feasible KKT point within ``stats["tol"]`` with a
+            confirmed cost.
+        result: a `RESULTS` item (``RESULTS[result]`` in words).
+        iterations: solver iterations of all runs and starts together.
+        wall_time_s: the wall-clock time of the call (compilation included).
+        spectral_abscissa: max Re lambda(A_c) (over the plants of a multi-model design).
         max_pole: max |lambda(A_c)|.
-        multipliers: the KKT multipliers of the active constraints.
-        cost_check: the independent check of the cost (two solvers, residuals).
-        history: what the strategies recorded (``runs``, ``best_run``, ``polish``, ``active_set``,
-            ``continuation``, ``iterates`` ...; see `design_compensator`).
-        stats: statistics: ``iterations``, ``runs`` (number of solver runs), ``tol``, ``active`` (the
-            constraints the certificate considered).
-        events: what was done, as data ((kind, dict) pairs), for `design_message`.
-        structure: the problem's `CompensatorStructure` (so that the design alone
-            defines the controller, e.g. for `jflex.sweep`).
+        margin: the stability margin (alpha(A_c) <= -margin).
+        max_pole_magnitude: the bound on every |lambda(A_c)|, or None.
+        cost_check: the independent check of J (``cost``, ``cost_sign``: J by two Lyapunov solvers, ...).
+        method, formulation, rho: the solver's name, "margin" or "shifted", the LTR control weight (None for
+            an H2 design).
+        history: what the strategies recorded (``runs``, ``polish``, ``active_set``, ``iterates``, ...).
+        stats: ``tol``, ``runs``, ``starts`` and what each entry point adds.
+        events: what was done, as (kind, dict) pairs, for `design_message`.
+        structure: the `CompensatorStructure` (LTR) or `ControllerStructure` (H2) of the controller, so that
+            the design alone defines it (e.g. for `jflex.fast_gain` and `jflex.sweep`).
     """
 
-    N: Any
-    P_w: Any
-    G: Any
     cost: float
-    grad_norm: float
+    h2_norm: float
+    controller: tuple
+    theta: Any
+    G: Any
+    kkt: float
     stationarity: float
     complementarity: float
+    multipliers: dict
+    active: tuple
+    converged: bool
+    result: RESULTS
     iterations: int
     wall_time_s: float
-    converged: bool
-    method: str
-    formulation: str
-    stability_margin: float
-    max_pole_magnitude: Any
-    rho: float
     spectral_abscissa: float
     max_pole: float
-    multipliers: dict
-    cost_check: dict
-    result: RESULTS = eqx.field(default_factory=lambda: RESULTS.successful)
+    margin: float
+    max_pole_magnitude: Any = None
+    cost_check: dict = eqx.field(default_factory=dict)
+    method: str = "barrier-newton"
+    formulation: str = "margin"
+    rho: Any = None
     history: Any = None
     stats: dict = eqx.field(default_factory=dict)
     events: tuple = ()
-    structure: Any = eqx.field(static=True, default=None)
+    structure: Any = None
+
+    @property
+    def K(self):
+        """K = -G = [[D_K, C_K], [B_K, A_K]] (None where no design was made)."""
+        return None if self.G is None else -np.asarray(self.G)
+
+    @property
+    def N(self):
+        """The paper's N (p x r, eq. 17c) of an LTR design."""
+        return self._ltr_split()[0]
+
+    @property
+    def P_w(self):
+        """The paper's P_w (p x m, eq. 17c) of an LTR design."""
+        return self._ltr_split()[1]
+
+    def _ltr_split(self):
+        if not hasattr(self.structure, "obs_indices"):
+            raise AttributeError("N and P_w are the gains of an LTR design (design_compensator); this design's "
+                                 f"structure is {type(self.structure).__name__}: use controller or G")
+        return self.structure.split(self.G)
+
+    @property
+    def order(self) -> int:
+        """The controller order k."""
+        return int(getattr(self.structure, "order", 0) or 0)
 
     @property
     def message(self) -> str:
@@ -102,11 +141,15 @@ def _word_of(formulation):
     return "J of the shifted loop" if formulation == "shifted" else "J"
 
 
-def _status_text(d: CompensatorDesign) -> list[str]:
+def _status_text(d: Design) -> list[str]:
     s = d.stats
     parts = []
+    if d.result == RESULTS.no_stabilising_start:
+        return [RESULTS[d.result]]
+    if d.converged and s.get("note") == ZERO_NOTE:
+        return [f"converged: {ZERO_NOTE}; H2 norm {d.h2_norm:.3g}"]
     if d.result == RESULTS.infeasible:
-        parts.append(f"infeasible: spectral abscissa {d.spectral_abscissa:.4g} (margin {d.stability_margin}), "
+        parts.append(f"infeasible: spectral abscissa {d.spectral_abscissa:.4g} (margin {d.margin}), "
                      f"max |pole| {d.max_pole:.4g}")
         return parts
     if d.result == RESULTS.untrustworthy_cost:
@@ -114,8 +157,9 @@ def _status_text(d: CompensatorDesign) -> list[str]:
         parts.append(f"cost not trustworthy: kron {c['cost']:.10g} vs sign {c['cost_sign']:.10g}, "
                      f"residual {c['residual_L']:.2e}")
     word = "converged" if d.converged else "NOT converged"
-    parts.append(f"{word}: relative KKT residual {d.grad_norm:.2e} (tol {s.get('tol', 1e-6):.0e}), "
-                 f"active {s.get('active') or 'none'}")
+    parts.append(f"{word}: relative KKT residual {d.kkt:.2e} (tol {s.get('tol', 1e-6):.0e}), "
+                 f"active {', '.join(d.active) or 'none'}; J {d.cost:.8g}, spectral abscissa "
+                 f"{d.spectral_abscissa:.4g} (margin {d.margin:g})")
     return parts
 
 
@@ -148,7 +192,7 @@ def _describe_run(e):
 
 
 def describe_event(kind: str, e: dict, formulation: str = "margin") -> list[str]:
-    """The sentences of one event of `CompensatorDesign.events`."""
+    """The sentences of one event of `Design.events`."""
     word = _word_of(formulation)
     if kind == "start":
         return ["start: stabilising_start from G = 0"]
@@ -191,7 +235,11 @@ def describe_event(kind: str, e: dict, formulation: str = "margin") -> list[str]
     return [f"{kind}: {e}"]
 
 
-def design_message(design: CompensatorDesign) -> str:
+#: The note of a design whose J is zero to rounding (`jflex.h2_design`): a global minimum, since J >= 0.
+ZERO_NOTE = "J = 0 to rounding: the disturbance does not reach z in closed loop (a global minimum)"
+
+
+def design_message(design: Design) -> str:
     """What happened, in words: the status with its KKT certificate, then each event of the design."""
     parts = _status_text(design)
     for kind, e in design.events:

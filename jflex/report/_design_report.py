@@ -61,18 +61,18 @@ def _paper_compensator():
 
 
 def compensator_entry(system, design, structure, *, mc=None) -> dict:
-    """One ``compensators`` entry of the section from a `CompensatorDesign`."""
+    """One ``compensators`` entry of the section from a `jflex.Design`."""
     N, P_w = np.asarray(design.N), np.asarray(design.P_w)
     entry = dict(
         obs_indices=list(structure.obs_indices),
         rho=design.rho,
         formulation=design.formulation,
-        stability_margin=design.stability_margin,
+        margin=design.margin,
         max_pole_magnitude=design.max_pole_magnitude,
         N=_tolist(N),
         P_w=_tolist(P_w),
         cost=design.cost,
-        grad_norm=design.grad_norm,
+        kkt=design.kkt,
         converged=design.converged,
         result=result_name(design.result),
         message=design.message,

@@ -156,12 +156,12 @@ def design_markdown(section: dict) -> str:
     ]
     for c in section["compensators"]:
         bound = c.get("max_pole_magnitude")
-        form = c["formulation"] + (f", margin {_fmt(c['stability_margin'])}" if c.get("stability_margin") else "")
+        form = c["formulation"] + (f", margin {_fmt(c['margin'])}" if c.get("margin") else "")
         if bound is not None:
             form += f", all poles within |s| <= {_fmt(bound)}"
         gm = c.get("gain_margin_db")
         lines.append(
-            f"| {tuple(c['obs_indices'])} | {form} | {_fmt(c['cost'])} | {_fmt(c['grad_norm'], 2)} | "
+            f"| {tuple(c['obs_indices'])} | {form} | {_fmt(c['cost'])} | {_fmt(c['kkt'], 2)} | "
             f"{_fmt(bool(c['converged']))} | {_fmt(c.get('damping'), 3)} | {_fmt(c.get('sigma_min'), 3)} "
             f"({_fmt(c.get('sigma_min_frequency'), 3)}) | {_fmt(gm, 3)} | {_fmt(c.get('phase_margin_deg'), 3)} | "
             f"{_fmt(c['spectral_abscissa'], 3)} | {c['method']}, {_fmt(c['wall_time_s'], 3)} s |"
