@@ -202,6 +202,29 @@ def test_observer_canonical_structure_is_the_paper_compensator(paper_problem, st
     np.testing.assert_allclose(Ac, np.asarray(jflex.design.closed_loop(p, start)), rtol=1e-12, atol=1e-12)
 
 
+def test_ltr_problem_through_the_general_path_takes_the_same_iterates(paper_problem, start):
+    """One engine: the paper's LTR problem given to `h2_design` as an H2Problem (`h2_problem_from_ltr`: the
+    general Kronecker derivatives) and to `design_compensator` (its eigen-basis closed forms), one plain
+    barrier-Newton run each from the same start under the same constraints (margin 0.01, |lambda| <= 1000),
+    take the same iterates: after 50 iterations the same G to rounding (measured 6e-14 relative; 1e-12), and
+    the whole run ends after the same number of iterations at the same J to 1e-6 relative (measured 8.6e-8:
+    700 ill-conditioned Newton steps amplify the rounding) and the same G to 1e-4 (measured 6e-6)."""
+    from jflex.design import BarrierNewton
+
+    general = h2_problem_from_ltr(paper_problem)
+    kw = dict(max_pole_magnitude=1000.0, starts=1, polish=False, active_set=False, rho_continuation=False)
+    for n in (50, 1500):
+        a = jflex.design_compensator(paper_problem, None, start, max_iterations=n, **kw)
+        b = jflex.h2_design(general, margin=0.01, max_pole_magnitude=1000.0, K0=-np.asarray(start), starts=1,
+                            solver=BarrierNewton(mu0=1e-4, max_iterations=n))
+        dG = np.linalg.norm(np.asarray(a.G) - np.asarray(b.G)) / np.linalg.norm(np.asarray(a.G))
+        assert a.iterations == b.iterations, (n, a.iterations, b.iterations)
+        if n == 50:
+            assert a.iterations == 50 and dG <= 1e-12, dG
+        else:
+            assert a.iterations < 1500 and dG <= 1e-4 and abs(a.cost - b.cost) <= 1e-6 * a.cost, (dG, a.cost, b.cost)
+
+
 def test_feedthrough_constraint_is_built_in_or_refused(rng):
     # DIS5: D12 and D21 both non-zero, D11 = 0: every gain of the parametrisation has D12 D_K D21 = 0
     # (for order 1: 5 of the 9 entries of K stay free; for order 0 none, only K = 0 remains).

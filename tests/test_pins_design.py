@@ -26,7 +26,9 @@ LQR_Q = np.diag([0.0, 0.0, 0.0, 0.0, 0.015, 0.0, 0.005, 0.0005])
 LQR_R = np.eye(2)
 
 #: J of today's default bounded designs (README table 18.111 and 18.193; to five digits from the
-#: default call, measured 18.1112043 and 18.1928535).
+#: default call, measured 18.1112043 and 18.1928535) in CI's process: numpy's BLAS on two threads. With one
+#: BLAS thread the (2, 2) call ends at another certified point of the same flat valley, J 18.1265713 (KKT
+#: 7.7e-9; docs/compensator.md), which this pin would flag: it pins the README's run, not the valley.
 BOUNDED_J = {(2, 2): 18.1112, (1, 3): 18.1929}
 #: J of `jflex reproduce`'s margin-only designs (README table). The margin-only problem has no
 #: minimiser in the valleys found (README): the end point depends on rounding (the default call in a
