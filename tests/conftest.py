@@ -49,7 +49,7 @@ SHARED_WORKER = {
 #: The groups that take longest (minutes of CPU each), started first: xdist hands the groups to the two workers in
 #: collection order, so the long ones at the front keep the last minutes from running on one worker alone.
 LONGEST_FIRST = ("default_designs", "paper_mu_runs", "test_reproduce_smoke", "test_sweep", "test_ltr_derivatives",
-                 "test_optimise", "test_h2", "test_tuning", "test_identification", "test_multimodel")
+                 "test_optimise", "test_h2", "test_readme", "test_tuning", "test_identification", "test_multimodel")
 
 
 def pytest_collection_modifyitems(config, items):
