@@ -52,29 +52,29 @@ def main(argv=None):
     schedule = gain_schedule(params, np.linspace(-np.pi / 2, np.pi / 2, args.n), start, max_iterations=args.iterations)
     plot_gain_schedule(os.path.join(args.out, "gain_schedule.png"), schedule)
     lines = schedule.messages()
-    lines.append(f"not converged at q2 (deg): {np.round(np.degrees(schedule.not_converged_q2()), 1).tolist()}")
+    lines.append(f"not converged at q2 (deg): {np.round(np.degrees(schedule.q2[~schedule.converged]), 1).tolist()}")
 
     design_q2 = np.deg2rad([-60.0, -30.0, 0.0, 30.0, 60.0])
     multi = multi_model_design(params, design_q2, None, structure=start.structure, max_iterations=args.iterations)
     lines.append(f"multi-model over q2 = {np.round(np.degrees(design_q2), 1).tolist()} deg: costs "
-                 f"{np.round(multi.costs, 3).tolist()}, {multi.iterations} iterations, converged {multi.converged}, "
-                 f"stationarity {multi.stationarity:.2e}, {multi.wall_time_s:.1f} s, "
-                 f"stable on the 361-point grid: {multi.stable_on_check_grid}")
+                 f"{np.round(multi.stats['costs'], 3).tolist()}, {multi.iterations} iterations, converged {multi.converged}, "
+                 f"KKT {multi.kkt:.2e}, {multi.wall_time_s:.1f} s, "
+                 f"stable on the 361-point grid: {multi.stats['stable_on_check_grid']}")
     # The gain schedule again, warm-started from the multi-model design (it meets the margin on a wider range).
-    wide = gain_schedule(params, np.linspace(-np.pi / 2, np.pi / 2, args.n), multi.controller,
+    wide = gain_schedule(params, np.linspace(-np.pi / 2, np.pi / 2, args.n), multi,
                          max_iterations=args.iterations)
     plot_gain_schedule(os.path.join(args.out, "gain_schedule_from_multi_model.png"), wide,
                        title="Gain schedule warm-started from the multi-model design")
     lines.append("gain schedule from the multi-model design:")
     lines.extend(wide.messages())
-    lines.append(f"not converged at q2 (deg): {np.round(np.degrees(wide.not_converged_q2()), 1).tolist()}; "
+    lines.append(f"not converged at q2 (deg): {np.round(np.degrees(wide.q2[~wide.converged]), 1).tolist()}; "
                  f"J: {np.round(np.asarray(wide.cost), 2).tolist()}")
     grid = q2_grid_with_zero(361)
     single = sweep(params, grid, start)
     results = {"single-point (q2 = 0)": single}
-    if multi.check is not None:
-        results["multi-model"] = multi.check
-        lines.append(summarise_sweep("multi-model", multi.check))
+    if multi.stats["check"] is not None:
+        results["multi-model"] = multi.stats["check"]
+        lines.append(summarise_sweep("multi-model", multi.stats["check"]))
     lines.append(summarise_sweep("single-point", single))
     plot_sweep(os.path.join(args.out, "multi_model_sweep.png"), results,
                title="Compensator over q2: q2 = 0 design vs multi-model design")

@@ -38,8 +38,6 @@ from .model import paper as paper  # noqa: E402  (the printed numbers, for refer
 
 __version__ = "0.1.0"
 
-from .batch import GainSchedule as GainSchedule  # noqa: E402
-from .batch import MultiModelDesign as MultiModelDesign  # noqa: E402
 from .batch import SweepResult as SweepResult  # noqa: E402
 from .batch import gain_schedule as gain_schedule  # noqa: E402
 from .batch import multi_model_design as multi_model_design  # noqa: E402

@@ -11,8 +11,8 @@ imported, in the user's cache directory:
 - a cache the user has configured for JAX (``JAX_COMPILATION_CACHE_DIR``, or ``jax_compilation_cache_dir``
   set before jflex is imported) is used as it is and not changed;
 - ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` as JAX reads it; when it is not set jflex caches every
-  program that took at least `MIN_COMPILE_TIME_S` to compile (JAX's default, 1 s, would skip most of
-  jflex's programs, which take 0.1-2 s each).
+  program (`MIN_COMPILE_TIME_S`; JAX's default, 1 s, would skip most of jflex's programs, which take
+  0.01-2 s each).
 """
 
 from __future__ import annotations
@@ -23,8 +23,10 @@ import pathlib
 import jax
 
 #: Programs that compile faster than this (seconds) are not written to the cache (unless
-#: ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` says otherwise).
-MIN_COMPILE_TIME_S = 0.1
+#: ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` says otherwise): 0, every program, since a design's host
+#: steps dispatch tens to hundreds of small programs (benchmarks/results/bench_design_time.md) whose
+#: compilation a later process would otherwise repeat.
+MIN_COMPILE_TIME_S = 0.0
 
 _OFF = ("", "0", "off", "false", "no", "none")
 

@@ -52,7 +52,7 @@ def test_schedule_element_at_q2_zero_equals_single_design(schedule, paper_mu_mod
     # q2 = 0 problem (LQR target from full_state_design). Same algorithm, same arithmetic: equal to rounding.
     plant = jflex.fast_subsystem(paper_mu_model, 0.0)
     K = jflex.full_state_design(plant).K
-    np.testing.assert_allclose(schedule.K_full[0], np.asarray(K), rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(schedule.stats[0]["K_full"], np.asarray(K), rtol=1e-10, atol=1e-14)
     problem = ltr_problem(plant.A, plant.B, plant.C, K, (1, 3), 1e-6)
     single = design_compensator(problem, G0=start.G, max_iterations=ITERATIONS, mu0=BATCH_DEFAULTS["mu0"],
                                 max_inner=BATCH_DEFAULTS["max_inner"])
@@ -64,10 +64,11 @@ def test_schedule_element_at_q2_zero_equals_single_design(schedule, paper_mu_mod
 def test_non_converged_elements_are_flagged(schedule):
     # 4 iterations cannot reach stationarity 1e-6; q2 = 180 deg has an infeasible warm start.
     assert not np.any(schedule.converged)
-    assert list(schedule.warm_start_feasible) == [True, True, False]
+    assert [st["warm_start_feasible"] for st in schedule.stats] == [True, True, False]
     msgs = schedule.messages()
-    assert "NOT converged" in msgs[0] and "warm start violates the margin" in msgs[2]
-    np.testing.assert_allclose(schedule.not_converged_q2(), SCHEDULE_Q2)
+    assert "NOT converged" in msgs[0] and "warm start violates the margin" in msgs[2], msgs
+    assert bool(schedule[2].result == jflex.design.RESULTS.no_stabilising_start)
+    np.testing.assert_allclose(schedule.q2[~schedule.converged], SCHEDULE_Q2)
     # The infeasible element was left at its start, not optimised (and not mixed into the others).
     np.testing.assert_array_equal(schedule.G[2], np.asarray(stabilising_compensator()))
     assert schedule.iterations[2] == 0 and schedule.iterations[0] == ITERATIONS
@@ -88,7 +89,7 @@ def test_map_schedule_gains_stabilise_by_numpy(schedule, paper_mu_model):
         N, P_w = schedule.G[i][:, :4], schedule.G[i][:, 4:]
         closed = np.block([[A, -B @ H0], [-N @ C, P0 - P_w @ H0]])
         assert np.linalg.eigvals(closed).real.max() < -0.01
-        assert np.linalg.eigvals(A - B @ schedule.K_full[i]).real.max() < 0
+        assert np.linalg.eigvals(A - B @ schedule.stats[i]["K_full"]).real.max() < 0
 
 
 def test_vmap_schedule_equals_map(schedule, paper_mu_model, start):
@@ -103,13 +104,13 @@ def test_vmap_schedule_equals_map(schedule, paper_mu_model, start):
     else:
         v = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="vmap")
         np.testing.assert_allclose(v.G, schedule.G, rtol=1e-8, atol=1e-8 * np.abs(schedule.G).max())
-    np.testing.assert_array_equal(v.warm_start_feasible, schedule.warm_start_feasible)
+    assert [st["warm_start_feasible"] for st in v.stats] == [st["warm_start_feasible"] for st in schedule.stats]
     np.testing.assert_array_equal(v.iterations, schedule.iterations)
 
 
 def test_multi_model_costs_and_check(multi, paper_mu_params, start):
     # Every iterate of the barrier method keeps the margin at every design configuration.
-    assert np.all(multi.spectral_abscissae < -0.01)
+    assert np.all(multi.stats["spectral_abscissae"] < -0.01)
     # J at q2 = 20 deg recomputed independently with scipy's Lyapunov solver (eq. 21-22).
     plant = jflex.fast_subsystem(paper_mu_params, float(np.deg2rad(20.0)))
     K = jflex.full_state_design(plant).K
@@ -117,7 +118,7 @@ def test_multi_model_costs_and_check(multi, paper_mu_params, start):
     Ac = np.asarray(pr.A_aug - pr.B_aug @ multi.G @ pr.C_aug)
     L = scipy.linalg.solve_continuous_lyapunov(Ac, -np.asarray(pr.X0))
     Qt = np.asarray(pr.Q) + np.asarray(pr.C_aug).T @ multi.G.T @ np.asarray(pr.R) @ multi.G @ np.asarray(pr.C_aug)
-    np.testing.assert_allclose(multi.costs[1], np.trace(Qt @ L), rtol=1e-8)
+    np.testing.assert_allclose(multi.stats["costs"][1], np.trace(Qt @ L), rtol=1e-8)
     # The objective decreased from the start (sum of the start's costs).
     start_costs = []
     for q in (0.0, np.deg2rad(20.0)):
@@ -125,11 +126,13 @@ def test_multi_model_costs_and_check(multi, paper_mu_params, start):
         K = jflex.full_state_design(plant).K
         pr = ltr_problem(plant.A, plant.B, plant.C, K, (1, 3), 1e-6)
         start_costs.append(float(jflex.ltr_cost(pr, start.G, check=False)))
-    assert multi.objective < sum(start_costs)
+    assert multi.cost == pytest.approx(float(np.sum(multi.stats["costs"])), rel=1e-12)  # the sum
+    assert multi.cost < sum(start_costs)
     assert not multi.converged  # 4 iterations
     # The claim about the fine grid is the fine grid's verdict.
-    assert multi.stable_on_check_grid == bool(np.all(multi.check.stable))
-    assert multi.check.stable[np.argmin(np.abs(multi.check.q2))]
+    check = multi.stats["check"]
+    assert multi.stats["stable_on_check_grid"] == bool(np.all(check.stable))
+    assert check.stable[np.argmin(np.abs(check.q2))]
 
 
 @pytest.mark.parametrize("aggregate", ["sum", "smoothmax"])
@@ -171,8 +174,8 @@ def test_multi_model_from_its_own_stabilising_start(wide_multi, paper_mu_params,
     # ... start=None finds one gain that meets it at both configurations at once, and the barrier
     # method's result still meets it at both.
     assert wide_multi.structure.obs_indices == (1, 3)
-    assert np.all(wide_multi.spectral_abscissae < -0.01)
-    assert np.all(np.isfinite(wide_multi.costs))
+    assert np.all(wide_multi.stats["spectral_abscissae"] < -0.01)
+    assert np.all(np.isfinite(wide_multi.stats["costs"]))
 
 
 def test_bad_input(paper_mu_params, paper_mu_model, start):

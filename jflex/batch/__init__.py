@@ -2,8 +2,6 @@
 
 from ._multimodel import BATCH_DEFAULTS as BATCH_DEFAULTS
 from ._multimodel import BATCH_SOLVER as BATCH_SOLVER
-from ._multimodel import GainSchedule as GainSchedule
-from ._multimodel import MultiModelDesign as MultiModelDesign
 from ._multimodel import gain_schedule as gain_schedule
 from ._multimodel import multi_model_design as multi_model_design
 from ._sharding import BATCH_AXIS as BATCH_AXIS

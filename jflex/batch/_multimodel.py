@@ -32,10 +32,17 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..control import FastGain, fast_gain
 from ..design import (
+    DEFECTIVE_CONDITION,
     KKT_TOLERANCE,
     RESULTS,
+    SpectralConstraints,
+    kkt_from_gradients,
+    ltr_controller,
     BarrierNewton,
     CompensatorStructure,
+    Design,
+    certify,
+    stack_designs,
     Objective,
     barrier_newton_run,
     closed_loop,
@@ -89,66 +96,8 @@ def _problem_at(plant, obs_indices, rho):
 # --------------------------------------------------------------------------- gain schedule
 
 
-class GainSchedule(eqx.Module):
-    """Result of `gain_schedule`: one full-state and one compensator design per q2.
-
-    Attributes:
-        q2: (n,) the grid.
-        K_full: (n, m, s) the full-state LQR gain at each q2 (u = -K x).
-        G: (n, p, r + m) the compensator gains [N P_w] at each q2.
-        cost: (n,) J(G) of eq. (21) (inf where the loop is not stable).
-        stationarity: (n,) the relative stationarity |G o grad phi| / phi of the last
-            barrier stage (the KKT measure of the canonical problem as mu -> 0).
-        iterations: (n,) Newton iterations used.
-        spectral_abscissa: (n,) of A~ - B~ G C~.
-        warm_start_feasible: (n,) whether the warm start met the margin at that q2
-            (if not, the element was not optimised).
-        lqr_stable: (n,) whether the redesigned full-state LQR loop is stable (Riccati solve succeeded).
-        converged: (n,) feasible with the margin, stationarity <= tol, within the iteration limit.
-        structure: the `CompensatorStructure` (static).
-    """
-
-    q2: Float[Array, " n"]
-    K_full: Float[Array, "n m s"]
-    G: Float[Array, "n p q"]
-    cost: Float[Array, " n"]
-    stationarity: Float[Array, " n"]
-    iterations: Int[Array, " n"]
-    spectral_abscissa: Float[Array, " n"]
-    warm_start_feasible: Bool[Array, " n"]
-    lqr_stable: Bool[Array, " n"]
-    converged: Bool[Array, " n"]
-    structure: CompensatorStructure = eqx.field(static=True)
-
-    @property
-    def N(self):
-        return np.asarray(self.G)[:, :, : -self.structure.n_inputs]
-
-    @property
-    def P_w(self):
-        return np.asarray(self.G)[:, :, -self.structure.n_inputs:]
-
-    def not_converged_q2(self) -> np.ndarray:
-        """The q2 values where the batch element did not converge."""
-        return np.asarray(self.q2)[~np.asarray(self.converged)]
-
-    def messages(self) -> list[str]:
-        """One line per element saying what happened."""
-        out = []
-        for i in range(len(np.asarray(self.q2))):
-            if not bool(self.warm_start_feasible[i]):
-                msg = "warm start violates the margin here: not optimised"
-            elif bool(self.converged[i]):
-                msg = f"converged (stationarity {float(self.stationarity[i]):.1e})"
-            else:
-                msg = (f"NOT converged: stationarity {float(self.stationarity[i]):.1e}, "
-                       f"{int(self.iterations[i])} iterations, abscissa {float(self.spectral_abscissa[i]):.3g}")
-            out.append(f"q2 = {float(self.q2[i]):+.4f}: {msg}")
-        return out
-
-
 def _schedule_kernel(q2, static):
-    model, start, margin, rho, tol, solver = static
+    model, start, margin, rho, solver = static
     plant = fast_subsystem(model, q2)
     problem, K_full = _problem_at(plant, start.structure.obs_indices, rho)
     G0 = start.G
@@ -158,21 +107,14 @@ def _schedule_kernel(q2, static):
     mu0 = solver.mu0 * ltr_cost(problem, jnp.where(ok0, G0, 0.0), check=False)
     st = barrier_newton_run(model, G0, jnp.where(ok0, mu0, 1.0), **solver.options())
     G = st.G
-    abscissa = spectral_abscissa(closed_loop(problem, G))
-    feasible = abscissa < -margin * (1 - 1e-9)
-    cost = jnp.where(abscissa < 0, ltr_cost(problem, jnp.where(abscissa < 0, G, G0), check=False), jnp.inf)
     lqr_ok = spectral_abscissa(plant.A - plant.B @ K_full) < 0
-    converged = lqr_ok & ok0 & feasible & (st.stationarity <= tol) & (st.iterations < solver.max_iterations)
     return {
+        "problem": problem,
         "K_full": K_full,
         "lqr_stable": lqr_ok,
         "G": G,
-        "cost": cost,
-        "stationarity": st.stationarity,
         "iterations": st.iterations,
-        "spectral_abscissa": abscissa,
         "warm_start_feasible": ok0,
-        "converged": converged,
     }
 
 
@@ -189,7 +131,7 @@ def gain_schedule(
     mode: str = "map",
     solver: BarrierNewton | None = None,
     **options,
-) -> GainSchedule:
+) -> Design:
     """Redesign the full-state LQR and the LTR compensator at every q2 of a grid, in one vmapped call.
 
     Arguments:
@@ -200,7 +142,8 @@ def gain_schedule(
         structure: the `CompensatorStructure` if ``start`` does not carry it.
         rho: the LTR control weight (eq. 26).
         margin: the stability margin of the canonical problem (fast time scale).
-        tol: the stationarity tolerance that counts as converged.
+        tol: the KKT tolerance of each element's certificate (`jflex.design.certify`, the test of a single
+            design).
         devices: JAX devices to shard the batch over (default all).
         mode: "map" (default): the batch is split over the devices (shard_map) and
             each device runs its elements one after the other (``lax.map``) inside
@@ -212,7 +155,12 @@ def gain_schedule(
             ``max_iterations=500``.
 
     Returns:
-        A `GainSchedule`; ``converged`` and `GainSchedule.messages` report per element.
+        A batched `jflex.Design` (leading axis over the grid): per element ``cost``, ``G``, ``kkt``,
+        ``converged``, ``result`` (by the certificate of a single design), ``iterations``; ``q2`` (and
+        ``grid["q2"]``) the grid; ``stats[i]`` holds the element's ``K_full`` (the redesigned full-state
+        LQR gain), ``lqr_stable`` and ``warm_start_feasible`` (an element whose warm start misses the margin
+        is not optimised: ``result`` no_stabilising_start). ``design[i]`` is element i, ``messages()`` one
+        line per element.
 
     Raises:
         ValueError: bad grid, unknown options, or a start of the wrong shape.
@@ -225,7 +173,7 @@ def gain_schedule(
     start.check_plant(fast_subsystem(model, float(q2[0])))
     if not rho > 0 or not margin >= 0:
         raise ValueError(f"rho must be > 0 and margin >= 0, got rho={rho}, margin={margin}")
-    static = (model, start, jnp.asarray(float(margin)), jnp.asarray(float(rho)), jnp.asarray(float(tol)),
+    static = (model, start, jnp.asarray(float(margin)), jnp.asarray(float(rho)),
               _batch_solver(solver, options).compiled())
     if mode == "vmap" and all(d.platform == "cpu" for d in (jax.devices() if devices is None else devices)):
         warnings.warn("gain_schedule(mode='vmap') can deadlock on CPU (batched LAPACK calls in XLA's thread pool); "
@@ -237,53 +185,25 @@ def gain_schedule(
         out = batch_map(_schedule_kernel, q2, static=static, devices=devices, sequential=True)
     else:
         raise ValueError(f"mode must be 'map' or 'vmap', got {mode!r}")
-    return GainSchedule(q2=q2, **{k: np.asarray(v) for k, v in out.items()}, structure=start.structure)
+    margin, tol = float(margin), float(tol)
+    designs = []
+    for i in range(q2.size):
+        problem = jax.tree_util.tree_map(lambda x: x[i], out["problem"])
+        extra = dict(K_full=np.asarray(out["K_full"][i]), lqr_stable=bool(out["lqr_stable"][i]),
+                     warm_start_feasible=bool(out["warm_start_feasible"][i]))
+        if not extra["warm_start_feasible"]:
+            d = certify(problem, start.G, margin=margin, tol=tol)
+            d = dataclasses.replace(d, converged=False, result=RESULTS.no_stabilising_start,
+                                    events=(("warm_start_infeasible", {}),))
+        else:
+            d = certify(problem, out["G"][i], margin=margin, tol=tol, iterations=int(out["iterations"][i]))
+            if not extra["lqr_stable"]:
+                d = dataclasses.replace(d, converged=False, result=RESULTS.infeasible)
+        designs.append(dataclasses.replace(d, stats={**d.stats, **extra}))
+    return stack_designs(designs, grid={"q2": q2})
 
 
 # --------------------------------------------------------------------------- multi-model design
-
-
-class MultiModelDesign(eqx.Module):
-    """Result of `multi_model_design`.
-
-    Attributes:
-        G: (p, r + m) the common compensator gain [N P_w].
-        structure: its `CompensatorStructure` (static).
-        q2, payload_mass: (k,) the design configurations.
-        costs: (k,) J_i(G) at each configuration.
-        objective: the sum or smooth maximum of the J_i.
-        spectral_abscissae: (k,) of each configuration's closed loop.
-        stationarity: relative stationarity of the last barrier stage.
-        iterations: Newton iterations.
-        converged: feasible everywhere with the margin and stationarity <= tol.
-        check: the `SweepResult` of G on the fine q2 grid (nominal payload), or None.
-        stable_on_check_grid: whether the closed loop is stable at every point of that grid.
-        wall_time_s: the call's wall time (compilation included).
-        aggregate: "sum" or "smoothmax".
-        result: a `jflex.design.RESULTS` item: successful (= converged), infeasible (some configuration
-            misses the margin) or not_stationary (the stationarity or the iteration limit).
-    """
-
-    G: Float[Array, "p q"]
-    structure: CompensatorStructure = eqx.field(static=True)
-    q2: Any = None
-    payload_mass: Any = None
-    costs: Any = None
-    objective: float = np.nan
-    spectral_abscissae: Any = None
-    stationarity: float = np.nan
-    iterations: int = 0
-    converged: bool = False
-    check: SweepResult | None = None
-    stable_on_check_grid: bool = False
-    wall_time_s: float = 0.0
-    aggregate: str = eqx.field(static=True, default="sum")
-    result: RESULTS = eqx.field(default_factory=lambda: RESULTS.not_stationary)
-
-    @property
-    def controller(self) -> FastGain:
-        """The common compensator as a `jflex.FastGain`."""
-        return FastGain.compensator(self.G, self.structure)
 
 
 def _stack(trees):
@@ -337,7 +257,7 @@ def multi_model_design(
     check_grid_q2=None,
     solver: BarrierNewton | None = None,
     **options,
-) -> MultiModelDesign:
+) -> Design:
     """One compensator for several configurations: minimise the sum or a smooth max of their LTR costs.
 
     Each configuration i (q2_i, and payload_i if given) has its own plant (in the
@@ -363,7 +283,12 @@ def multi_model_design(
         **options: instead of ``solver``, fields of `BATCH_SOLVER` to change (`BATCH_DEFAULTS`).
 
     Returns:
-        A `MultiModelDesign` with the check on the fine grid.
+        A `jflex.Design` of the common gain: ``cost`` the aggregate (sum or smooth maximum of the J_i),
+        ``kkt`` the relative KKT residual of the aggregate problem (its gradient and the margin constraint of
+        every configuration near its bound, `jflex.design.kkt_from_gradients`), ``converged`` by that
+        certificate with every J_i confirmed (`jflex.design.certify`); ``stats`` holds ``q2``,
+        ``payload_mass``, ``costs`` (the J_i), ``spectral_abscissae``, ``aggregate``, ``temperature``,
+        ``check`` (the `SweepResult` on the fine grid, or None) and ``stable_on_check_grid``.
 
     Raises:
         ValueError: bad grids, mismatched lengths, a start that violates the margin at some
@@ -416,13 +341,28 @@ def multi_model_design(
     st = _multi_model_run(objs, start.G, mu0, jnp.asarray(float(margin)), jnp.asarray(T), aggregate,
                           solver.compiled())
     G = jnp.asarray(st.G)
-    costs = np.array([float(ltr_cost(p, G, check=False)) for p in problems])
-    alphas = np.array([float(spectral_abscissa(closed_loop(p, G))) for p in problems])
-    objective = float(np.sum(costs)) if aggregate == "sum" else float(T * np.log(np.sum(np.exp((costs - costs.max()) / T)))
-                                                                       + costs.max())
-    feasible = bool(np.all(alphas < -margin * (1 - 1e-9)))
-    converged = feasible and float(st.stationarity) <= tol and int(st.iterations) < int(solver.max_iterations)
-    result = RESULTS.successful if converged else RESULTS.not_stationary if feasible else RESULTS.infeasible
+    singles = [certify(p, G, margin=float(margin), tol=tol) for p in problems]
+    costs = np.array([d.cost for d in singles])
+    alphas = np.array([d.spectral_abscissa for d in singles])
+    weights = np.ones(len(problems))
+    if aggregate == "sum":
+        objective = float(np.sum(costs))
+    else:
+        objective = float(T * np.log(np.sum(np.exp((costs - costs.max()) / T))) + costs.max())
+        weights = np.exp((costs - costs.max()) / T) / np.sum(np.exp((costs - costs.max()) / T))
+    feasible = bool(np.all(alphas < -margin * (1 - 1e-9))) and bool(np.all(np.isfinite(costs)))
+    trustworthy = all(d.result != RESULTS.untrustworthy_cost for d in singles)
+    kkt = dict(kkt=np.inf, stationarity=np.inf, complementarity=np.inf, multipliers={}, active=[])
+    if feasible:
+        grad, active = np.zeros(G.size), []
+        for i, (p, w) in enumerate(zip(problems, weights)):
+            grad += w * np.asarray(jax.grad(lambda G, p=p: ltr_cost(p, G, check=False))(G)).ravel()
+            for name, fn, value in SpectralConstraints(float(margin)).near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
+                active.append((f"{name}[{i}]", np.asarray(jax.grad(fn)(G)).ravel(), value))
+        kkt = kkt_from_gradients(np.asarray(G).ravel(), grad, objective, active)
+    converged = feasible and trustworthy and kkt["kkt"] <= tol
+    result = (RESULTS.successful if converged else RESULTS.infeasible if not feasible
+              else RESULTS.untrustworthy_cost if not trustworthy else RESULTS.not_stationary)
     fine = np.linspace(-np.pi, np.pi, 361) if check_grid_q2 is None else np.asarray(check_grid_q2, dtype=float)
     check = None
     stable = False
@@ -433,9 +373,16 @@ def multi_model_design(
             stable = bool(np.all(check.stable))
         except ValueError:  # not stable at the nominal payload's q2 closest to 0
             check, stable = None, False
-    return MultiModelDesign(
-        G=np.asarray(G), structure=start.structure, q2=q2, payload_mass=payload, costs=costs, objective=objective,
-        spectral_abscissae=alphas, stationarity=float(st.stationarity), iterations=int(st.iterations),
-        converged=converged, check=check, stable_on_check_grid=stable, wall_time_s=time.perf_counter() - t0,
-        aggregate=aggregate, result=result,
+    N, P_w = start.structure.split(G)
+    return Design(
+        cost=objective, h2_norm=float(np.sqrt(objective)), controller=ltr_controller(start.structure, N, P_w),
+        theta=np.asarray(G).ravel(), G=np.asarray(G), kkt=float(kkt["kkt"]), stationarity=float(kkt["stationarity"]),
+        complementarity=float(kkt["complementarity"]), multipliers=kkt["multipliers"], active=tuple(kkt["active"]),
+        converged=bool(converged), result=result, iterations=int(st.iterations), wall_time_s=time.perf_counter() - t0,
+        spectral_abscissa=float(np.max(alphas)), max_pole=float(max(d.max_pole for d in singles)),
+        margin=float(margin), cost_check={"per_configuration": [d.cost_check for d in singles]},
+        rho=float(rho), stats=dict(q2=q2, payload_mass=payload, costs=costs, spectral_abscissae=alphas,
+                                   aggregate=aggregate, temperature=T, check=check, stable_on_check_grid=stable,
+                                   tol=float(tol), barrier_stationarity=float(st.stationarity)),
+        structure=start.structure,
     )

@@ -160,7 +160,7 @@ def fast_gain(design: Any, structure: CompensatorStructure | None = None) -> Fas
     Arguments:
         design: a `FastGain` (returned as is); a `FullStateDesign` (its K); a
             compensator result with ``G`` and ``structure`` (a `jflex.Design`,
-            a `jflex.batch.MultiModelDesign`); a pair (N, P_w) with ``structure``;
+            a `jflex.multi_model_design` result); a pair (N, P_w) with ``structure``;
             or an array: G when ``structure`` is given, else the full-state K.
         structure: the `CompensatorStructure` when ``design`` does not carry it.
 

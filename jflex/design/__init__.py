@@ -63,6 +63,8 @@ from ._optimise import KKT_TOLERANCE as KKT_TOLERANCE
 from ._optimise import METHODS as METHODS
 from ._optimise import POLISH_OPTIONS as POLISH_OPTIONS
 from ._solution import Design as Design
+from ._solution import stack_designs as stack_designs
+from ._optimise import certify as certify
 from ._optimise import ltr_controller as ltr_controller
 from ._optimise import Objective as Objective
 from ._optimise import barrier_newton_run as barrier_newton_run

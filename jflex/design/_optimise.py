@@ -220,6 +220,40 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
     )
 
 
+def certify(
+    problem: LTRProblem,
+    G: Float[ArrayLike, "p q"],
+    *,
+    margin: float = 0.01,
+    max_pole_magnitude: float | None = None,
+    tol: float = KKT_TOLERANCE,
+    iterations: int = 0,
+    method: str = "barrier-newton",
+    formulation: str = "margin",
+    events=(),
+    history=None,
+) -> Design:
+    """The `Design` at G: the one certificate of every LTR design (single, or each element of a batch).
+
+    The feasibility test (numpy's eigenvalues of A_c against the constraints), the independent check of J
+    (two Lyapunov solvers) and the relative KKT residual of `kkt_residual`; ``converged`` only for a
+    feasible point with a confirmed J and kkt <= tol.
+
+    Arguments:
+        problem: the `LTRProblem`.
+        G: the gain [N P_w].
+        margin, max_pole_magnitude: the constraints (as in `design_compensator`).
+        tol: the KKT tolerance.
+        iterations, method, formulation, events, history: what the solver did, recorded in the result.
+
+    Returns:
+        The `Design` (``wall_time_s`` the time of this certificate).
+    """
+    return _finalise(problem, G, method=method, formulation=formulation, margin=margin,
+                     max_pole_magnitude=max_pole_magnitude, iterations=iterations, t0=time.perf_counter(), tol=tol,
+                     events=list(events), history=history)
+
+
 def ltr_controller(structure, N, P_w) -> tuple:
     """(A_K, B_K, C_K, D_K) of the paper's compensator (eq. 17-19) with gains N, P_w.
 

@@ -11,7 +11,10 @@ from __future__ import annotations
 
 from typing import Any
 
+import dataclasses
+
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -101,6 +104,60 @@ class Design(eqx.Module):
     stats: dict = eqx.field(default_factory=dict)
     events: tuple = ()
     structure: Any = None
+    grid: dict = eqx.field(default_factory=dict)
+
+    # ------------------------------------------------------------------ batches
+
+    @property
+    def batch_size(self) -> int | None:
+        """The number of elements of a batched design (`stack_designs`), None for a single design."""
+        return None if np.ndim(self.cost) == 0 else int(np.shape(self.cost)[0])
+
+    @property
+    def q2(self):
+        """The q2 of each element of a design batched over q2 (`jflex.gain_schedule`), from ``grid``."""
+        if "q2" not in self.grid:
+            raise AttributeError("this design has no q2 grid (only a design batched over q2 has)")
+        return self.grid["q2"]
+
+    def __getitem__(self, i: int) -> "Design":
+        """Element i of a batched design, as a single `Design`."""
+        n = self.batch_size
+        if n is None:
+            raise TypeError("a single design has no elements (only a batched design, stack_designs, has)")
+        i = int(i)
+        if not -n <= i < n:
+            raise IndexError(f"element {i} of a batch of {n}")
+        items = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in _PER_ELEMENT:
+                items[f.name] = v[i]
+            elif f.name == "controller":
+                items[f.name] = tuple(np.asarray(x)[i] for x in v)
+            elif f.name == "result":
+                items[f.name] = _result_item(int(np.asarray(v._value)[i]))
+            elif f.name == "grid":
+                items[f.name] = {k: np.asarray(x)[i] for k, x in v.items()}
+            elif f.name in _ARRAYS:
+                items[f.name] = None if v is None else np.asarray(v)[i]
+            else:
+                items[f.name] = v
+        for k in ("cost", "h2_norm", "kkt", "stationarity", "complementarity", "wall_time_s", "spectral_abscissa",
+                  "max_pole"):
+            items[k] = float(items[k])
+        items["iterations"], items["converged"] = int(items["iterations"]), bool(items["converged"])
+        return Design(**items)
+
+    def messages(self) -> list[str]:
+        """One line per element of a batched design (with its grid point), or the one message."""
+        if self.batch_size is None:
+            return [self.message]
+        out = []
+        for i in range(self.batch_size):
+            where = ", ".join(f"{k} = {float(np.asarray(v)[i]):+.4f}" for k, v in self.grid.items())
+            out.append(f"{where}: {self[i].message}" if where else self[i].message)
+        return out
 
     @property
     def K(self):
@@ -121,7 +178,9 @@ class Design(eqx.Module):
         if not hasattr(self.structure, "obs_indices"):
             raise AttributeError("N and P_w are the gains of an LTR design (design_compensator); this design's "
                                  f"structure is {type(self.structure).__name__}: use controller or G")
-        return self.structure.split(self.G)
+        m = self.structure.n_inputs
+        G = np.asarray(self.G)
+        return G[..., : G.shape[-1] - m], G[..., G.shape[-1] - m:]
 
     @property
     def order(self) -> int:
@@ -130,8 +189,71 @@ class Design(eqx.Module):
 
     @property
     def message(self) -> str:
-        """`design_message` of this design."""
+        """`design_message` of this design (of a batched design: how many elements converged)."""
+        if self.batch_size is not None:
+            ok = int(np.sum(np.asarray(self.converged)))
+            return f"{ok} of {self.batch_size} elements converged (messages() gives each)"
         return design_message(self)
+
+
+#: The fields of a batched `Design` that are a tuple over the elements (dicts, names, events).
+_PER_ELEMENT = ("multipliers", "active", "cost_check", "history", "events", "stats", "theta")
+#: The fields of a batched `Design` that are arrays with a leading batch axis.
+_ARRAYS = ("cost", "h2_norm", "G", "kkt", "stationarity", "complementarity", "converged", "iterations",
+           "wall_time_s", "spectral_abscissa", "max_pole")
+
+
+def _result_item(index: int) -> RESULTS:
+    for name in RESULTS._name_to_item:
+        item = getattr(RESULTS, name)
+        if int(np.asarray(item._value)) == index:
+            return item
+    raise ValueError(f"no RESULTS item {index}")
+
+
+def stack_designs(designs, *, grid: dict | None = None) -> Design:
+    """A batched `Design` from single designs of the same problem shape: every array field gets a leading
+    axis over the designs, the per-element dicts and names become tuples, ``result`` a batched `RESULTS`.
+
+    Arguments:
+        designs: a non-empty sequence of single `Design` objects with the same gain shape and structure.
+        grid: the batch coordinates, e.g. ``{"q2": (n,) array}`` (each of length n).
+
+    Returns:
+        The batched `Design` (``design[i]`` is element i again; ``batch_size`` is n).
+    """
+    designs = list(designs)
+    if not designs or any(not isinstance(d, Design) or d.batch_size is not None for d in designs):
+        raise ValueError("stack_designs needs a non-empty sequence of single jflex.Design objects")
+    grid = {k: np.asarray(v) for k, v in (grid or {}).items()}
+    for k, v in grid.items():
+        if v.shape[:1] != (len(designs),):
+            raise ValueError(f"stack_designs: grid[{k!r}] has {v.shape[:1]} entries for {len(designs)} designs")
+    shapes = {np.shape(d.G) for d in designs if d.G is not None}
+    if len(shapes) > 1:
+        raise ValueError(f"stack_designs: gains of different shapes {sorted(shapes)}")
+    first = designs[0]
+    items = {}
+    for f in dataclasses.fields(Design):
+        values = [getattr(d, f.name) for d in designs]
+        if f.name in _PER_ELEMENT:
+            items[f.name] = tuple(values)
+        elif f.name == "controller":
+            items[f.name] = tuple(np.stack([np.asarray(c[j]) for c in values]) for j in range(len(values[0])))
+        elif f.name == "result":
+            idx = np.array([int(np.asarray(v._value)) for v in values])
+            items[f.name] = eqx.tree_at(lambda r: r._value, values[0],
+                                        jnp.asarray(idx, dtype=jnp.asarray(values[0]._value).dtype))
+        elif f.name == "G":
+            shape = next(iter(shapes)) if shapes else ()
+            items[f.name] = np.stack([np.full(shape, np.nan) if v is None else np.asarray(v) for v in values])
+        elif f.name in _ARRAYS:
+            items[f.name] = np.asarray(values)
+        elif f.name == "grid":
+            items[f.name] = grid
+        else:
+            items[f.name] = getattr(first, f.name)
+    return Design(**items)
 
 
 # --------------------------------------------------------------------------- words
@@ -196,6 +318,8 @@ def describe_event(kind: str, e: dict, formulation: str = "margin") -> list[str]
     word = _word_of(formulation)
     if kind == "start":
         return ["start: stabilising_start from G = 0"]
+    if kind == "warm_start_infeasible":
+        return ["the warm start violates the margin here: not optimised"]
     if kind == "missing_starts":
         return [f"only {e['found']} of the {e['wanted']} perturbed starts were found "
                 f"(4 x {e['wanted'] + 1} perturbations tried)"]

@@ -9,7 +9,6 @@ import numpy as np
 
 from ..batch import (
     SWEEP_CSV_COLUMNS,
-    GainSchedule,
     SweepResult,
     nominal_designs,
     q2_grid_with_zero,
@@ -181,7 +180,7 @@ def summarise_sweep(name: str, res: SweepResult) -> str:
     return "\n".join(parts)
 
 
-def plot_gain_schedule(path: str, schedule: GainSchedule, *, title: str | None = None) -> str:
+def plot_gain_schedule(path: str, schedule, *, title: str | None = None) -> str:
     """The compensator gains N, P_w and the full-state gains against q2 (symlog axes); non-converged q2 marked."""
     import matplotlib
 
@@ -198,7 +197,7 @@ def plot_gain_schedule(path: str, schedule: GainSchedule, *, title: str | None =
                 ax.plot(q, gains[:, i, j], lw=1)
         ax.set_yscale("symlog", linthresh=1.0)
         ax.set_ylabel(f"{name} entries")
-    K = np.asarray(schedule.K_full)
+    K = np.stack([np.asarray(st["K_full"]) for st in schedule.stats])
     for i in range(K.shape[1]):
         for j in range(K.shape[2]):
             axes[2].plot(q, K[:, i, j], lw=1)
