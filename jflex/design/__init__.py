@@ -95,6 +95,7 @@ from ._moerder_calise import MoerderCalise as MoerderCalise
 from ._optax_solver import OPTAX_OPTIMISERS as OPTAX_OPTIMISERS
 from ._optax_solver import OptaxObjective as OptaxObjective
 from ._optax_solver import OptaxSolver as OptaxSolver
+from ._optax_minimiser import OptaxMinimiser as OptaxMinimiser
 from ._optimise import preset as preset
 from ._solution import RESULTS as RESULTS
 from ._solution import RUN_RESULTS as RUN_RESULTS

@@ -256,7 +256,7 @@ def scipy_reference(params: ArmParams, controller0, scenarios, *, scipy_iteratio
                     optimiser: str = "lbfgs") -> dict:
     """jflex's tuning against scipy L-BFGS-B with finite differences over the scipy loop, to the same cost.
 
-    Both minimise the same F from delta = 0. jflex runs L-BFGS (`jflex.tune`) for
+    Both minimise the same F from delta = 0. jflex runs `jflex.tune` with ``optimiser`` for
     ``jflex_iterations``. scipy: one evaluation of F over the scipy loop is timed
     in the same run; with ``scipy_iterations`` > 0, scipy L-BFGS-B (forward
     differences, step ``fd_step`` in delta: the default 1e-8 drowns in the
@@ -265,8 +265,9 @@ def scipy_reference(params: ArmParams, controller0, scenarios, *, scipy_iteratio
     2 shared cores one scipy iteration of the 24-parameter problem takes tens of
     minutes) scipy's time to jflex's final F is *estimated* as
     (jflex's F-and-gradient evaluations) x (parameters + 1) x (one scipy
-    evaluation): L-BFGS-B with exact finite differences would follow the same
-    path; noise in the differences can only make it slower.
+    evaluation): for ``optimiser="lbfgs"`` L-BFGS-B with exact finite differences would
+    follow the same path, and noise in the differences can only make it slower; for Adam the
+    estimate assumes scipy needs as many evaluations as Adam did.
 
     Returns:
         dict with both sides' F, wall times (jflex's compile apart), evaluations,
@@ -509,12 +510,13 @@ def tuning_markdown(section: dict) -> str:
     ref = section.get("scipy_reference")
     if ref:
         text = (f"Short problem ({ref['problem']['parameters']} parameters, one manoeuvre T = 0.5 s run to 1 s): "
-                f"jflex's L-BFGS took F from {ref['F_start']:.4g} to {ref['jflex']['F_final']:.4g} in "
+                f"jflex ({ref['jflex'].get('method', 'optax lbfgs')}) took F from {ref['F_start']:.4g} to {ref['jflex']['F_final']:.4g} in "
                 f"{ref['jflex']['time_to_same_F_s']:.0f} s ({ref['jflex']['evaluations']} evaluations; compile "
                 f"{ref['jflex']['compile_and_first_gradient_s']:.0f} s apart); scipy L-BFGS-B with finite differences "
                 f"over a solve_ivp loop: one evaluation {ref['scipy']['one_evaluation_s']:.1f} s, to the same F "
                 f"{ref['scipy']['time_to_same_F_s']:.0f} s ({ref['to_same_F']}): {_g(ref['time_ratio_to_same_F'])}x "
-                f"({_g(ref['time_ratio_to_same_F_with_compile'])}x with jflex's compile).")
+                f"({_g(ref['time_ratio_to_same_F_with_compile'])}x with jflex's compile); not like for like: scipy's "
+                "adaptive RK45 at rtol 1e-9 against jflex's one fixed Merson step per control interval.")
         lines += ["### Against scipy with finite differences", "", text, ""]
     for fig in section.get("figures", []):
         lines += [f"![{fig}]({fig})", ""]

@@ -44,6 +44,7 @@ reference the report checks the tuned controller with.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import diffrax as dfx
 import equinox as eqx
@@ -61,6 +62,7 @@ from ..control import (
     fast_design,
     paper_controllers,
 )
+from ..design import OptaxMinimiser, iterative_solve
 from ..model import (
     ArmParams,
     arm_model,
@@ -362,16 +364,19 @@ def evaluate_scenarios(params: ArmParams, controller: AbstractController, scenar
     return fn(controller.fast.gain, controller, groups, len(scenarios), settings)
 
 
-_LBFGS = optax.lbfgs()
-
-
-@eqx.filter_jit
-def _lbfgs_step(problem, delta, state, value, grad):
-    updates, state = _LBFGS.update(grad, state, delta, value=value, grad=grad, value_fn=lambda d: problem(d)[0])
-    delta = optax.apply_updates(delta, updates)
-    tree_get = optax.tree_utils.tree_get
-    # the line search has evaluated F and its gradient at the accepted point
-    return delta, state, tree_get(state, "value"), tree_get(state, "grad"), tree_get(state, "num_linesearch_steps")
+def _tuning_solver(optimiser, iterations, learning_rate, gtol, callback) -> OptaxMinimiser:
+    """The `jflex.design.OptaxMinimiser` that `tune`'s ``optimiser`` names (a preset name, a transformation or
+    the solver itself)."""
+    if isinstance(optimiser, OptaxMinimiser):
+        return optimiser
+    if isinstance(optimiser, optax.GradientTransformation):
+        return OptaxMinimiser(optimiser, max_iterations=iterations, gtol=gtol, callback=callback)
+    if optimiser == "lbfgs":
+        return OptaxMinimiser.lbfgs(max_iterations=iterations, gtol=gtol, callback=callback)
+    if optimiser == "adam":
+        return OptaxMinimiser.adam(learning_rate, max_iterations=iterations, gtol=gtol, callback=callback)
+    raise ValueError(f"optimiser must be one of {OPTIMISERS}, an optax.GradientTransformation or a "
+                     f"jflex.design.OptaxMinimiser, got {optimiser!r}")
 
 
 def ltr_controller(params: ArmParams, **design_options) -> CompositeOutputControl:
@@ -406,7 +411,7 @@ def tune(
     stability_margin: float = 0.01,
     stability_weight: float = 1e4,
     path_points: int = 3,
-    optimiser: str = "lbfgs",
+    optimiser: Any = "lbfgs",
     iterations: int = 20,
     learning_rate: float = 0.02,
     gtol: float = 1e-3,
@@ -427,10 +432,13 @@ def tune(
         dt_control: sampling period h, s.
         stability_margin, stability_weight, path_points: the stability constraint
             (module docstring).
-        optimiser: "lbfgs" (`optax.lbfgs` with its zoom line search) or "adam"
+        optimiser: "lbfgs" (`optax.lbfgs` with its zoom line search), "adam"
             (`optax.adam` with ``learning_rate``; a step into a non-finite cost
-            returns to the best iterate with a quarter of the step; the best
-            iterate is returned).
+            returns to the best iterate with a quarter of the step), any
+            `optax.GradientTransformation`, or a `jflex.design.OptaxMinimiser`
+            (run as it is: its fields replace iterations, learning_rate, gtol
+            and callback). The solver runs on the design solvers' driver
+            (`jflex.design.iterative_solve`); the best iterate is returned.
         iterations: the iteration budget.
         learning_rate: Adam's step in delta (relative units).
         gtol: converged when |dF/d delta| <= gtol.
@@ -450,11 +458,10 @@ def tune(
     """
     settings = CostSettings(objective, float(torque_weight), float(dt_control), float(stability_margin),
                             float(stability_weight), int(path_points))
-    if optimiser not in OPTIMISERS:
-        raise ValueError(f"optimiser must be one of {OPTIMISERS}, got {optimiser!r}")
     iterations = check_option("iterations", iterations, lower=0, integer=True)
     learning_rate = check_option("learning_rate", learning_rate, lower=0.0, strict_lower=True)
     gtol = check_option("gtol", gtol, lower=0.0)
+    solver = _tuning_solver(optimiser, iterations, learning_rate, gtol, callback)
     if not isinstance(params, ArmParams):
         raise ValueError(f"params must be a jflex.ArmParams, got {type(params).__name__}")
     scenarios = _check_scenarios("scenarios", scenarios)
@@ -465,65 +472,25 @@ def tune(
         controller0 = ltr_controller(params, **(design_options or {}))
 
     problem = tuning_problem(params, controller0, scenarios, settings)
-    delta = jnp.zeros_like(controller0.fast.gain)
-    (value, (cost_before, stab_before)), grad = objective_value_and_grad(problem, delta)
-    history = [float(value)]
-    evaluations = 1
-    best = (float(value), delta, float(jnp.linalg.norm(grad)))
-    best_grad = grad
-    shrinks = 0
-    converged = best[2] <= gtol
-    it = 0
+    delta0 = jnp.zeros_like(controller0.fast.gain)
+    out = iterative_solve(solver, problem, delta0)
+    rec = out.history
+    delta, it, shrinks = out.G, out.iterations, rec["shrinks"]
+    converged = out.result == "successful"
     message = ""
-    if optimiser == "lbfgs":
-        # strong types throughout: a weakly typed initial state would compile the step twice
-        state = jax.tree.map(lambda a: jnp.array(a, dtype=jnp.asarray(a).dtype), _LBFGS.init(delta))
-
-        def step(delta, state, value, grad):
-            return _lbfgs_step(problem, delta, state, value, grad)
-    else:
-        adam = optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate)
-        state = adam.init(delta)
-
-        def step(delta, state, value, grad):
-            # the update is a few array operations, run eagerly; F and its gradient reuse the one compiled program
-            updates, state = adam.update(grad, state, delta)
-            delta = optax.apply_updates(delta, updates)
-            (value, _), grad = objective_value_and_grad(problem, delta)
-            return delta, state, value, grad, 1
-
-    while not converged and it < iterations:
-        delta, state, value, grad, trials = step(delta, state, value, grad)
-        evaluations += int(trials)
-        it += 1
-        if not (np.isfinite(float(value)) and bool(jnp.all(jnp.isfinite(grad)))):
-            history.append(float("nan"))
-            if optimiser == "lbfgs":
-                message = f"iteration {it}: non-finite cost or gradient; stopped at the best iterate"
-                break
-            # Adam stepped out of the region where the loop can be simulated (e.g. an unstable compensator):
-            # back to the best iterate with a quarter of the step
-            shrinks += 1
-            delta, value, grad = best[1], best[0], best_grad
-            state = adam.init(delta)
-            state.hyperparams["learning_rate"] = jnp.asarray(learning_rate * 0.25**shrinks)
-            continue
-        g = float(jnp.linalg.norm(grad))
-        history.append(float(value))
-        if callback is not None:
-            callback(it, float(value), g)
-        if float(value) < best[0]:
-            best = (float(value), delta, g)
-            best_grad = grad
-        converged = g <= gtol and float(value) <= best[0]
-    delta = best[1]
-    if shrinks and not message:
+    if out.result == "nonfinite":
+        message = f"iteration {it}: non-finite cost or gradient; stopped at the best iterate"
+    if shrinks:
         message = f"Adam step shrunk {shrinks}x by 4 after non-finite costs; "
     if converged:
-        message += f"converged: |dF/d delta| = {best[2]:.2e} <= gtol = {gtol:g} after {it} iterations"
-    elif not message or shrinks:
-        message += (f"iteration budget ({iterations}) spent, |dF/d delta| = {best[2]:.2e} > gtol = {gtol:g} "
-                   "at the best iterate")
+        message += (f"converged: |dF/d delta| = {rec['best_grad_norm']:.2e} <= gtol = {solver.gtol:g} after {it} "
+                    "iterations")
+    elif out.result != "nonfinite" or shrinks:
+        message += (f"iteration budget ({solver.max_iterations}) spent, |dF/d delta| = {rec['best_grad_norm']:.2e} > "
+                    f"gtol = {solver.gtol:g} at the best iterate")
+    history, evaluations = rec["values"], rec["evaluations"]
+    cost_before, stab_before = rec["aux_start"]
+    best = (rec["best_value"], delta, rec["best_grad_norm"])
     controller = problem.controller(delta)
     (_, (cost_after, stab_after)), _ = objective_value_and_grad(problem, delta)
     held_before, _, _ = evaluate_scenarios(params, controller0, held_out, settings, stability=False)
