@@ -9,7 +9,7 @@ three starts h2_design itself uses):
   includes the stabilisation of the starts); compile = first call - second call.
 - jflex h2_design, mu0 1e-2: the same solver (`jflex.design.BarrierNewton`) with a larger first
   barrier weight (no recompilation).
-- jflex Moerder-Calise: G <- `jflex.design.h2_moerder_calise_gain`(G) with step halving when J rises or
+- jflex Moerder-Calise: G <- `jflex.design.derivatives.h2_moerder_calise_gain`(G) with step halving when J rises or
   the margin is violated (only where D21 = 0, the map's static LQ case).
 - scipy BFGS and scipy L-BFGS-B: the reference a Python user would write, in numpy/scipy only: the
   barrier function phi = J + mu log trace X_margin with `scipy.linalg.solve_continuous_lyapunov` and
@@ -54,7 +54,8 @@ import scipy.linalg
 import scipy.optimize
 
 import jflex
-from jflex.design import BarrierNewton, h2_moerder_calise_gain, h2_problem, h2_starts, kkt_from_gradients
+from jflex.design import BarrierNewton, h2_problem, h2_starts, kkt_from_gradients
+from jflex.design.derivatives import h2_moerder_calise_gain
 from jflex.report import write_csv
 
 MARGIN = 1e-3

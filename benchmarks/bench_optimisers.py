@@ -1,6 +1,6 @@
 """Compensator optimisers on the paper problem from the same 16 stabilising starts (issue 5, Speed).
 
-jflex methods (barrier-newton: the default call, which runs `jflex.design.DEFAULT_PORTFOLIO`
+jflex methods (barrier-newton: the default call, which runs `jflex.design.solvers.DEFAULT_PORTFOLIO`
 from 5 starts (the given start and 4 perturbations of it) and polishes the best end point; the
 portfolio from the one start; each of the portfolio's runs alone; optax L-BFGS; optax Adam;
 Moerder-Calise), each run start by start through `design_compensator`, against a
@@ -37,10 +37,10 @@ from jflex.design import (
     kkt_residual,
     ltr_cost,
     ltr_problem,
-    moerder_calise_fixed_point_test,
     perturbed_starts,
     stabilising_start,
 )
+from jflex.design.solvers import moerder_calise_fixed_point_test
 from jflex.batch import fingerprint
 from jflex.report import write_csv
 

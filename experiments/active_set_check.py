@@ -1,7 +1,7 @@
 """The active-set phase of the bounded design, traced leg by leg (README, fixed-order compensator).
 
 `jflex.design_compensator` with a pole-magnitude bound ends with an active-set
-phase (`jflex.design.face_newton`): trust-region Newton on the face where
+phase (`jflex.design.constraints.face_newton`): trust-region Newton on the face where
 the active spectral constraints hold with equality, with the exact Hessian of
 the Lagrangian. This script makes the design without that phase
 (``active_set=False``), checks the constraints' first and second derivatives
@@ -25,15 +25,15 @@ import jax
 import numpy as np
 
 import jflex
-from jflex.design import (
+from jflex.design import closed_loop
+from jflex.design.constraints import (
     face_point,
     reduce_to_face,
-    closed_loop,
     constraint_values,
-    eigen_factor,
     face_constraints,
     face_newton,
 )
+from jflex.design.derivatives import eigen_factor
 from jflex.report import BOUNDED_POLE_MAGNITUDE, CANONICAL, write_csv
 
 jax.config.update("jax_enable_x64", True)

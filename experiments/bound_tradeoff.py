@@ -29,12 +29,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jflex  # noqa: E402
-from jflex.design import (
-    DEFECTIVE_CONDITION,  # noqa: E402
-    FACE_TOLERANCE,
-    SINGLE_CONSTRAINTS,
-)
-from jflex.design import ACTIVE_SET_MAX_ITERATIONS, BOUND_CONSTRAINTS
+from jflex.design.constraints import DEFECTIVE_CONDITION, FACE_TOLERANCE, SINGLE_CONSTRAINTS
+from jflex.design.constraints import ACTIVE_SET_MAX_ITERATIONS, BOUND_CONSTRAINTS
 from jflex.report import (  # noqa: E402
     CANONICAL,
     compensator_entry,

@@ -5,21 +5,18 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from jflex.design import (
+from jflex.design import closed_loop, design_compensator, kkt_residual, moerder_calise
+from jflex.design.constraints import (
     bound_pair_constraints,
-    closed_loop,
     constraint_values,
-    design_compensator,
-    eigen_factor,
     face_constraints,
     face_newton,
-    kkt_residual,
     margin_pair_constraints,
-    moerder_calise,
     pair_invariants,
     project_onto_face,
 )
-from jflex.design import FACE_TARGET, PAIR_CONSTRAINTS
+from jflex.design.derivatives import eigen_factor
+from jflex.design.constraints import FACE_TARGET, PAIR_CONSTRAINTS
 
 MARGIN = 0.01
 BOUND = 1000.0
@@ -230,7 +227,8 @@ def test_face_newton_stops_at_once_at_its_own_end_point(paper_problem, bounded_d
 
 def test_active_set_resolution_and_errors(paper_problem, start):
     # Default: on for barrier-newton on the margin formulation with a pole bound, off otherwise.
-    from jflex.design import ActiveSet, preset
+    from jflex.design import ActiveSet
+    from jflex.design.solvers import preset
 
     assert isinstance(preset(paper_problem, max_pole_magnitude=BOUND), ActiveSet)
     assert not isinstance(preset(paper_problem), ActiveSet)

@@ -15,11 +15,11 @@ from jflex.design import (
     cost_check,
     full_state_design,
     ltr_cost,
-    ltr_gradient,
     ltr_problem,
-    moerder_calise_gain,
     stabilising_start,
 )
+from jflex.design.derivatives import ltr_gradient
+from jflex.design.solvers import moerder_calise_gain
 
 
 @functools.lru_cache(maxsize=None)
@@ -185,7 +185,7 @@ def test_three_gradients_agree(problem_and_gain):
 def test_moerder_calise_gain_solves_22c(problem_and_gain):
     # For S, L frozen at G, the Moerder-Calise gain G' makes R G' C~ L C~^T - B~^T S L C~^T = 0 (eq. 22c).
     problem, G = problem_and_gain
-    from jflex.design import lyapunov_pair
+    from jflex.design.derivatives import lyapunov_pair
 
     Gm = np.asarray(moerder_calise_gain(problem, G))
     S, L = (np.asarray(m) for m in lyapunov_pair(problem, G))

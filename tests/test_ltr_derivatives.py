@@ -11,23 +11,19 @@ import numpy as np
 import pytest
 from test_compensator import paper_problem_and_start
 
-from jflex.design import (
+from jflex.design import ltr_cost
+from jflex.design.derivatives import (
     EIGENVECTOR_CONDITION_LIMIT,
     REFINEMENT_TOLERANCE,
-    autodiff_model,
-    barrier_objective,
     eig_solve_stacked,
     eigenvector_condition,
     shifted_factor,
-    spectral_barrier,
-    Objective,
     cost_derivatives,
     derivatives,
     eigen_factor,
     log_trace_derivatives,
-    ltr_cost,
-    phi_model,
 )
+from jflex.design.solvers import autodiff_model, barrier_objective, spectral_barrier, Objective, phi_model
 
 MARGIN = 0.01
 

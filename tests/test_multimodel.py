@@ -16,15 +16,8 @@ from jflex.batch import (
     gain_schedule,
     multi_model_design,
 )
-from jflex.design import (
-    autodiff_model,
-    barrier_objective,
-    CompensatorStructure,
-    Objective,
-    design_compensator,
-    ltr_cost,
-    ltr_problem,
-)
+from jflex.design import CompensatorStructure, design_compensator, ltr_cost, ltr_problem
+from jflex.design.solvers import autodiff_model, barrier_objective, Objective
 
 # q2 = 180 deg: the start (stable at q2 = 0) is unstable there, so that element must be flagged, not optimised.
 SCHEDULE_Q2 = np.deg2rad([0.0, 20.0, 180.0])

@@ -5,18 +5,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from jflex.design import (
-    barrier_newton_host,
-    Objective,
-    barrier_newton_run,
-    closed_loop,
-    design_compensator,
-    kkt_residual,
-    ltr_cost,
-    ltr_gradient,
-    moerder_calise,
-    phi_model,
-)
+from jflex.design import closed_loop, design_compensator, kkt_residual, ltr_cost, moerder_calise
+from jflex.design.derivatives import ltr_gradient
+from jflex.design.solvers import barrier_newton_host, Objective, barrier_newton_run, phi_model
 
 MARGIN = 0.01
 
@@ -158,7 +149,8 @@ def test_rho1_design_reaches_kkt_and_matches_moerder_calise(rho1_problem, rho1_d
 
 
 def test_rho_continuation_schedule_and_errors(paper_problem):
-    from jflex.design import DEFAULT_PORTFOLIO, BarrierNewton, MultiStart, Polish, Portfolio, RhoContinuation, preset
+    from jflex.design import BarrierNewton, MultiStart, Polish, Portfolio, RhoContinuation
+    from jflex.design.solvers import DEFAULT_PORTFOLIO, preset
 
     # Decades from 1 down to (excluding) the problem's rho = 1e-6, for True and for "portfolio".
     decades = (1.0, 0.1, 0.01, 1e-3, 1e-4, 1e-5)
@@ -187,7 +179,7 @@ def test_rho_continuation_schedule_and_errors(paper_problem):
 def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
     # "portfolio" (the default without G0) runs the DEFAULT_PORTFOLIO from the same start and keeps
     # the lowest J; each run is checked against its own single-run call (same start, budget, mu0).
-    from jflex.design import DEFAULT_PORTFOLIO
+    from jflex.design.solvers import DEFAULT_PORTFOLIO
 
     budget = dict(max_iterations=40, max_inner=20)
     best = design_compensator(paper_problem, None, start, rho_continuation="portfolio", **budget)
@@ -201,7 +193,7 @@ def test_portfolio_keeps_the_lowest_cost(paper_problem, start):
     assert best.iterations == sum(r.iterations for r in alone)
     assert f"best of {len(DEFAULT_PORTFOLIO)} runs" in best.message
     # A mu0 given by the caller replaces the portfolio's: the runs at two mu0 become one each.
-    from jflex.design import preset
+    from jflex.design.solvers import preset
 
     assert len(preset(paper_problem, mu0=1e-3).solver.solver.solvers) == 2
 
@@ -233,7 +225,7 @@ def test_multistart_keeps_the_lowest_cost_over_perturbed_starts(paper_problem, s
 def test_polish_continues_from_the_best_point(paper_problem, start):
     # polish=True: one more barrier-Newton run at the small barrier weights from the end point; it is
     # kept only if J did not rise, and its iterations are counted.
-    from jflex.design import POLISH_OPTIONS
+    from jflex.design.solvers import POLISH_OPTIONS
 
     budget = dict(max_iterations=30, max_inner=15)
     plain = design_compensator(paper_problem, None, start, rho_continuation=False, **budget)
@@ -252,7 +244,8 @@ def test_polish_continues_from_the_best_point(paper_problem, start):
 
 def test_default_call_resolution(paper_problem):
     # Without G0 the default call is multi-start (DEFAULT_STARTS) and polished; with G0, one start, no polish.
-    from jflex.design import DEFAULT_STARTS, POLISH_OPTIONS, BarrierNewton, MultiStart, OptaxSolver, Polish, preset
+    from jflex.design import DEFAULT_STARTS, BarrierNewton, MultiStart, OptaxSolver, Polish
+    from jflex.design.solvers import POLISH_OPTIONS, preset
 
     default = preset(paper_problem)
     assert isinstance(default, Polish) and default.solver.starts == DEFAULT_STARTS == 5
@@ -359,7 +352,8 @@ def test_two_phase_model_equals_eager_model(paper_problem, start):
 
 
 def test_constraint_objects_share_one_feasibility_test(paper_problem, start):
-    from jflex.design import CONSTRAINT_TYPES, CONSTRAINTS, PoleBound, SpectralConstraints, StabilityMargin
+    from jflex.design import PoleBound, SpectralConstraints, StabilityMargin
+    from jflex.design.constraints import CONSTRAINT_TYPES, CONSTRAINTS
 
     lam = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, start)))
     alpha, rad = lam.real.max(), np.abs(lam).max()
@@ -400,7 +394,8 @@ def test_solver_objects_give_the_keyword_call(paper_problem, start):
 
 def test_status_enum_and_message(default_design):
     # The result carries a status; the words are made from it by design_message, not by the solver.
-    from jflex.design import RESULTS, design_message
+    from jflex.design import RESULTS
+    from jflex.design.solvers import design_message
 
     d = default_design
     assert bool(d.result == RESULTS.successful) == d.converged

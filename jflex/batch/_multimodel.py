@@ -32,7 +32,6 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..control import FastGain, fast_gain
 from ..design import (
-    DEFECTIVE_CONDITION,
     KKT_TOLERANCE,
     RESULTS,
     SpectralConstraints,
@@ -43,16 +42,13 @@ from ..design import (
     Design,
     certify,
     stack_designs,
-    Objective,
-    barrier_newton_run,
     closed_loop,
-    is_feasible,
     ltr_cost,
     paper_ltr_problem,
-    phi_model,
     stabilising_start,
-    sum_models,
 )
+from ..design.constraints import DEFECTIVE_CONDITION
+from ..design.solvers import Objective, barrier_newton_run, is_feasible, phi_model, sum_models
 from ..linalg import spectral_abscissa
 from ..model import ArmModel, ArmParams, arm_model, fast_subsystem, two_time_scale
 from ..model import paper as _paper

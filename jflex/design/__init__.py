@@ -1,37 +1,17 @@
-"""Fast-control design: the full-state LQR (eq. 15), the fixed-order compensator's LTR problem (eq. 17-27), its closed-form derivatives, the spectral constraints as objects, the solvers behind one interface (barrier Newton, face Newton, optax, Moerder-Calise) and one driver, the strategies that wrap them, the design result with its status and KKT certificate, and the robustness measures."""
+"""Fast-control design: the full-state LQR (eq. 15), the fixed-order compensator's LTR problem (eq. 17-27)
+and the fixed-order H2 problem of any plant in LFT form, the spectral constraints as objects, the solvers
+behind one interface (barrier Newton, face Newton, optax, Moerder-Calise) and one driver, the strategies
+that wrap them, the one result `Design` with its status and KKT certificate, and the robustness measures.
 
-from ._active_set import ACTIVE_SET_MAX_ITERATIONS as ACTIVE_SET_MAX_ITERATIONS
-from ._active_set import BOUND_CONSTRAINTS as BOUND_CONSTRAINTS
-from ._active_set import CLUSTER_FORMS as CLUSTER_FORMS
-from ._active_set import CONSTRAINTS as CONSTRAINTS
-from ._active_set import FACE_TARGET as FACE_TARGET
-from ._active_set import FACE_TOLERANCE as FACE_TOLERANCE
-from ._active_set import PAIR_CONSTRAINTS as PAIR_CONSTRAINTS
-from ._active_set import SINGLE_CONSTRAINTS as SINGLE_CONSTRAINTS
-from ._active_set import FaceConstraints as FaceConstraints
-from ._active_set import FaceResult as FaceResult
-from ._active_set import bound_pair_constraints as bound_pair_constraints
-from ._active_set import constraint_values as constraint_values
-from ._active_set import eigenvalue_conditions as eigenvalue_conditions
-from ._active_set import eigenvalue_derivatives as eigenvalue_derivatives
-from ._active_set import face_constraints as face_constraints
-from ._active_set import face_newton as face_newton
-from ._active_set import is_closed_pair as is_closed_pair
-from ._active_set import margin_pair_constraints as margin_pair_constraints
-from ._active_set import pair_invariants as pair_invariants
-from ._active_set import project_onto_face as project_onto_face
-from ._constraints import AbstractClusterConstraint as AbstractClusterConstraint
-from ._constraints import AbstractSpectralConstraint as AbstractSpectralConstraint
-from ._constraints import BoundPairProduct as BoundPairProduct
-from ._constraints import BoundPairQ as BoundPairQ
-from ._constraints import CONSTRAINT_TYPES as CONSTRAINT_TYPES
-from ._constraints import FAST_PAIR_CONSTRAINTS as FAST_PAIR_CONSTRAINTS
-from ._constraints import MarginPairProduct as MarginPairProduct
-from ._constraints import MarginPairSum as MarginPairSum
+What a script needs is here; the machinery is in three public submodules: `jflex.design.solvers` (the
+driver's parts, barrier functions, presets and constants, results in words), `jflex.design.constraints`
+(the cluster forms of the spectral constraints and the active-set face method) and
+`jflex.design.derivatives` (the closed-form derivatives of the costs and barriers).
+"""
+
 from ._constraints import PoleBound as PoleBound
 from ._constraints import SpectralConstraints as SpectralConstraints
 from ._constraints import StabilityMargin as StabilityMargin
-from ._constraints import make_constraint as make_constraint
 from ._lqr import FullStateDesign as FullStateDesign
 from ._lqr import full_state_design as full_state_design
 from ._lqr import paper_lqr_weights as paper_lqr_weights
@@ -40,76 +20,31 @@ from ._ltr import LTRProblem as LTRProblem
 from ._ltr import closed_loop as closed_loop
 from ._ltr import cost_check as cost_check
 from ._ltr import ltr_cost as ltr_cost
-from ._ltr import ltr_gradient as ltr_gradient
 from ._ltr import ltr_problem as ltr_problem
 from ._ltr import paper_ltr_problem as paper_ltr_problem
-from ._ltr import lyapunov_pair as lyapunov_pair
-from ._ltr import moerder_calise_gain as moerder_calise_gain
-from ._ltr_derivatives import EigenFactor as EigenFactor
-from ._ltr_derivatives import TermValues as TermValues
-from ._ltr_derivatives import cayley_transform as cayley_transform
-from ._ltr_derivatives import cost_derivatives as cost_derivatives
-from ._ltr_derivatives import derivatives as derivatives
-from ._ltr_derivatives import eigen_factor as eigen_factor
-from ._ltr_derivatives import log_trace_derivatives as log_trace_derivatives
-from ._ltr_derivatives import term_derivatives as term_derivatives
-from ._ltr_derivatives import term_values as term_values
-from ._optimise import BARRIER_DEFAULTS as BARRIER_DEFAULTS
-from ._optimise import DEFAULT_PORTFOLIO as DEFAULT_PORTFOLIO
 from ._optimise import DEFAULT_STARTS as DEFAULT_STARTS
-from ._constraints import DEFECTIVE_CONDITION as DEFECTIVE_CONDITION
-from ._optimise import FORMULATIONS as FORMULATIONS
 from ._optimise import KKT_TOLERANCE as KKT_TOLERANCE
-from ._optimise import METHODS as METHODS
-from ._optimise import POLISH_OPTIONS as POLISH_OPTIONS
 from ._solution import Design as Design
 from ._solution import stack_designs as stack_designs
 from ._optimise import certify as certify
 from ._optimise import ltr_controller as ltr_controller
-from ._optimise import Objective as Objective
-from ._optimise import barrier_newton_run as barrier_newton_run
 from ._optimise import design_compensator as design_compensator
-from ._optimise import is_feasible as is_feasible
 from ._optimise import kkt_residual as kkt_residual
 from ._optimise import moerder_calise as moerder_calise
-from ._optimise import (
-    moerder_calise_fixed_point_test as moerder_calise_fixed_point_test,
-)
 from ._optimise import perturbed_starts as perturbed_starts
-from ._optimise import phi_model as phi_model
 from ._optimise import stabilising_start as stabilising_start
-from ._optimise import sum_models as sum_models
-from ._active_set import FACE_UPDATE as FACE_UPDATE
 from ._active_set import FaceNewton as FaceNewton
-from ._active_set import FaceObjective as FaceObjective
-from ._barrier_newton import INTERIOR_UPDATE as INTERIOR_UPDATE
 from ._barrier_newton import BarrierNewton as BarrierNewton
-from ._barrier_newton import BarrierObjective as BarrierObjective
-from ._iterate import HOST_LOOP_CHUNK as HOST_LOOP_CHUNK
-from ._iterate import AbstractDesignSolver as AbstractDesignSolver
-from ._iterate import SolverOutcome as SolverOutcome
 from ._iterate import iterative_solve as iterative_solve
-from ._iterate import loop as loop
-from ._moerder_calise import MCObjective as MCObjective
 from ._moerder_calise import MoerderCalise as MoerderCalise
-from ._optax_solver import OPTAX_OPTIMISERS as OPTAX_OPTIMISERS
-from ._optax_solver import OptaxObjective as OptaxObjective
 from ._optax_solver import OptaxSolver as OptaxSolver
 from ._optax_minimiser import OptaxMinimiser as OptaxMinimiser
-from ._optimise import preset as preset
 from ._solution import RESULTS as RESULTS
-from ._solution import RUN_RESULTS as RUN_RESULTS
-from ._solution import describe_event as describe_event
-from ._solution import design_message as design_message
-from ._strategies import ACTIVE_SET_ROUNDS as ACTIVE_SET_ROUNDS
-from ._strategies import CONTINUATION_STAGE_ITERATIONS as CONTINUATION_STAGE_ITERATIONS
-from ._strategies import RELEASE_STATIONARITY as RELEASE_STATIONARITY
 from ._strategies import ActiveSet as ActiveSet
 from ._strategies import MultiStart as MultiStart
 from ._strategies import Polish as Polish
 from ._strategies import Portfolio as Portfolio
 from ._strategies import RhoContinuation as RhoContinuation
-from ._strategies import decades as decades
 from ._robustness import closed_loop_plant_modes as closed_loop_plant_modes
 from ._robustness import loop_state_space as loop_state_space
 from ._robustness import margins_from_sigma as margins_from_sigma
@@ -118,25 +53,14 @@ from ._robustness import return_difference_sigma as return_difference_sigma
 from ._h2 import ControllerStructure as ControllerStructure
 from ._h2 import H2Problem as H2Problem
 from ._h2 import h2_cost as h2_cost
-from ._h2 import h2_derivatives as h2_derivatives
 from ._h2 import h2_design as h2_design
-from ._h2 import h2_moerder_calise_gain as h2_moerder_calise_gain
 from ._h2 import h2_problem as h2_problem
 from ._h2 import h2_problem_from_ltr as h2_problem_from_ltr
 from ._optimise import kkt_from_gradients as kkt_from_gradients
 from ._plant import Plant as Plant
 from ._plant import plant_from_arrays as plant_from_arrays
 from ._h2 import h2_starts as h2_starts
-from ._barrier_newton import autodiff_model as autodiff_model
-from ._barrier_newton import barrier_newton_host as barrier_newton_host
-from ._barrier_newton import barrier_objective as barrier_objective
-from ._barrier_newton import spectral_barrier as spectral_barrier
-from ._ltr_derivatives import EIGEN_RESIDUAL_TOLERANCE as EIGEN_RESIDUAL_TOLERANCE
-from ._ltr_derivatives import EIGENVECTOR_CONDITION_LIMIT as EIGENVECTOR_CONDITION_LIMIT
-from ._ltr_derivatives import REFINEMENT_TOLERANCE as REFINEMENT_TOLERANCE
-from ._ltr_derivatives import eig_solve_stacked as eig_solve_stacked
-from ._ltr_derivatives import eigenvector_condition as eigenvector_condition
-from ._ltr_derivatives import shifted_factor as shifted_factor
-from ._active_set import face_point as face_point
-from ._active_set import reduce_to_face as reduce_to_face
 from ._solution import result_name as result_name
+from . import constraints as constraints
+from . import derivatives as derivatives
+from . import solvers as solvers

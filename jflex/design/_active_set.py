@@ -18,7 +18,7 @@ by trust-region Newton steps in the face's tangent space, in coordinates
 relative to G (G' = G o (1 + x)):
 
 - the Hessian is that of the Lagrangian, J's closed form
-  (`jflex.design.derivatives`) plus nu_i times the second
+  (`jflex.design.derivatives.derivatives`) plus nu_i times the second
   derivatives of the active eigenvalues (second-order perturbation theory of a
   simple eigenvalue in the closed loop's eigen basis, the same
   eigendecomposition as J's), with the least-squares multipliers nu;
@@ -256,8 +256,8 @@ def face_point(problem, G, margin, bound, active, skip_fallback=False):
         problem: the `LTRProblem`.
         G: the gain.
         margin, bound: the spectral constraints.
-        active: the names of the active constraints (`jflex.design.CONSTRAINT_TYPES`).
-        skip_fallback: as in `jflex.design.derivatives`.
+        active: the names of the active constraints (`jflex.design.constraints.CONSTRAINT_TYPES`).
+        skip_fallback: as in `jflex.design.derivatives.derivatives`.
     """
     factor = eigen_factor(closed_loop(problem, G))
     J, g, H = derivatives(problem, G, (("cost", 0.0),), factor=factor, skip_fallback=skip_fallback)[0]
@@ -454,7 +454,7 @@ def face_newton(
     Returns:
         A `FaceResult`. Compiled once per problem shape, active set, margin, bound and tol (the
         last three static); not vmap-compatible as a whole (the dict of multipliers, host checks),
-        its loop (`FaceNewton` under `jflex.design.loop`) is.
+        its loop (`FaceNewton` under `jflex.design.solvers.loop`) is.
     """
     t0 = time.perf_counter()
     G = _check_gain(problem, G)

@@ -6,10 +6,10 @@ where X_m solves (A_c + margin I) X + X (A_c + margin I)^T + I = 0 (finite iff t
 the Lyapunov equation of the Cayley transform of A_c / max_pole_magnitude (finite iff all poles lie
 inside that disc): the barrier terms of the `jflex.design.SpectralConstraints`. phi is minimised for a
 decreasing sequence of mu by a trust-region Newton method with the exact Hessian (the closed forms of
-`jflex.design.derivatives`), in coordinates relative to the gains of each stage. Every trial point that
+`jflex.design.derivatives.derivatives`), in coordinates relative to the gains of each stage. Every trial point that
 violates a constraint is rejected.
 
-`BarrierNewton` is the solver (`jflex.design.AbstractDesignSolver`; driven in compiled chunks by
+`BarrierNewton` is the solver (`jflex.design.solvers.AbstractDesignSolver`; driven in compiled chunks by
 `jflex.design.iterative_solve`); `barrier_newton_run` runs the same loop in a `lax.while_loop` for callers
 inside a compiled batch (`jflex.batch`).
 """
@@ -165,8 +165,8 @@ def phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
     The derivatives are the closed forms of `jflex.design`: one
     eigendecomposition of the closed loop serves the feasibility test, J, the
     margin barrier and the pole-magnitude barrier (``solver``, see
-    `jflex.design.derivatives`). The first phase
-    (`jflex.design.term_values`) costs the eigendecomposition and one
+    `jflex.design.derivatives.derivatives`). The first phase
+    (`jflex.design.derivatives.term_values`) costs the eigendecomposition and one
     Lyapunov solve per term, about a third of the whole; the second
     (`term_derivatives`) adds the adjoint solves, the Hessians and, where the
     eigen basis is not accurate, the Kronecker fallback.

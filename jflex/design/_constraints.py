@@ -10,7 +10,7 @@ with A_c = A~ - B~ G C~ the closed loop of eq. (20). Each constraint is an `eqx.
 
 - ``of_eigenvalues(lam)``: its value over the whole spectrum (the feasibility test);
 - ``value(problem, G)``: its value as a function of G that JAX can differentiate (for `jflex.kkt_residual`);
-- ``barrier_term``: the log-barrier term of the interior point that keeps it (`jflex.design.term_values`);
+- ``barrier_term``: the log-barrier term of the interior point that keeps it (`jflex.design.derivatives.term_values`);
 - ``face_parts(...)``: value, gradient and Hessian on the eigenvalue that carries it (the face method).
 
 Where the eigenvalue that carries the margin or the bound is about to coalesce with another, the
@@ -450,7 +450,7 @@ class SpectralConstraints(eqx.Module):
         return ok
 
     def barrier_terms(self, formulation: str = "margin"):
-        """The interior point's barrier terms (`jflex.design.term_values`) after J's: the margin's (the
+        """The interior point's barrier terms (`jflex.design.derivatives.term_values`) after J's: the margin's (the
         "shifted" formulation puts the margin into J and a log trace at shift 0 instead) and the bound's."""
         if formulation == "shifted":
             extra = () if self.max_pole_magnitude is None else (("log_trace", 0.0),)

@@ -32,8 +32,8 @@ class SolverOutcome(eqx.Module):
     Attributes:
         G: the end point.
         iterations: iterations made.
-        result: why it stopped, a name of `jflex.design.RUN_RESULTS`.
-        events: what it did, as (kind, dict) pairs for `jflex.design.design_message`.
+        result: why it stopped, a name of `jflex.design.solvers.RUN_RESULTS`.
+        events: what it did, as (kind, dict) pairs for `jflex.design.solvers.design_message`.
         history: solver dependent (a dict, or a list of costs).
         state: the final state.
     """

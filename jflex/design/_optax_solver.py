@@ -2,13 +2,14 @@
 
 `OptaxSolver` minimises phi_mu(G) = J(G) + mu B(G) (`jflex.design.BarrierNewton`'s function; inf where
 a constraint is violated, such steps rejected) for a decreasing sequence of mu, in coordinates relative
-to the start (x = G / scale), with optax's L-BFGS (backtracking line search) or Adam: a cross-check of the
+to the start (x = G / scale), with the `optax.GradientTransformation` it holds (`OptaxSolver.lbfgs`:
+L-BFGS with a backtracking line search; `OptaxSolver.adam`: Adam; or any other): a cross-check of the
 Newton method, not a replacement.
 """
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -21,36 +22,38 @@ from ._constraints import SpectralConstraints
 from ._iterate import AbstractDesignSolver, SolverOutcome
 from ._ltr import ltr_cost
 
-#: The optimisers `OptaxSolver` knows by name.
+#: The presets of `OptaxSolver` (``method=`` of `jflex.design_compensator`).
 OPTAX_OPTIMISERS = ("lbfgs", "adam")
 
-
-def _optax_parts(obj, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate):
-    if which == "lbfgs":
-        opt = optax.lbfgs(memory_size=20, linesearch=optax.scale_by_backtracking_linesearch(
-            max_backtracking_steps=40, store_grad=True))
-    else:
-        opt = optax.adam(learning_rate)
-    f = lambda x: barrier_objective(obj, x * scale, mu, formulation, margin, max_pole_magnitude)
-    return opt, f
+#: The L-BFGS of `OptaxSolver.lbfgs`: memory 20, backtracking line search (one instance, so that a jitted step
+#: compiles once per problem shape).
+BARRIER_LBFGS = optax.lbfgs(memory_size=20, linesearch=optax.scale_by_backtracking_linesearch(
+    max_backtracking_steps=40, store_grad=True))
+#: The Adam of `OptaxSolver.adam`, its learning rate a hyperparameter set in the state.
+BARRIER_ADAM = optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
 
 
-@eqx.filter_jit
-def _optax_init(obj, x, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate):
-    opt, f = _optax_parts(obj, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate)
-    return opt.init(x), f(x)
+def _phi(obj, scale, mu, formulation, margin, max_pole_magnitude):
+    return lambda x: barrier_objective(obj, x * scale, mu, formulation, margin, max_pole_magnitude)
 
 
 @eqx.filter_jit
-def _optax_step(obj, x, state, fx, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate):
+def _optax_init(transform, obj, x, scale, mu, formulation, margin, max_pole_magnitude, learning_rate):
+    state = transform.init(x)
+    if isinstance(getattr(state, "hyperparams", None), dict) and learning_rate is not None:
+        state.hyperparams["learning_rate"] = jnp.asarray(learning_rate, dtype=x.dtype)
+    return state, _phi(obj, scale, mu, formulation, margin, max_pole_magnitude)(x)
+
+
+@eqx.filter_jit
+def _optax_step(transform, obj, x, state, fx, scale, mu, formulation, margin, max_pole_magnitude):
     """One optimiser step on phi_mu(x * scale); a step to a non-finite value (destabilising) is rejected."""
-    opt, f = _optax_parts(obj, scale, mu, formulation, margin, max_pole_magnitude, which, learning_rate)
-    if which == "lbfgs":
+    f = _phi(obj, scale, mu, formulation, margin, max_pole_magnitude)
+    if optax.tree_utils.tree_get(state, "value", default=None) is not None:  # a line search keeps F and grad
         value, grad = optax.value_and_grad_from_state(f)(x, state=state)
-        updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=f)
     else:
         value, grad = jax.value_and_grad(f)(x)
-        updates, state = opt.update(grad, state, x)
+    updates, state = transform.update(grad, state, x, value=value, grad=grad, value_fn=f)
     x_new = optax.apply_updates(x, updates)
     f_new = f(x_new)
     ok = jnp.isfinite(f_new) & jnp.all(jnp.isfinite(x_new))
@@ -74,38 +77,52 @@ class _OptaxState(eqx.Module):
 
 
 class OptaxSolver(AbstractDesignSolver):
-    """optax L-BFGS or Adam on phi_mu, one barrier stage per `step` (module docstring).
+    """An optax transformation on phi_mu, one barrier stage per `step` (module docstring).
 
     Fields:
-        optimiser: "lbfgs" (memory 20, backtracking line search) or "adam".
+        transform: the `optax.GradientTransformation` (`OptaxSolver.lbfgs`, `OptaxSolver.adam`, or any).
+        label: its name in the design's record (``method``).
         mu0: the first barrier weight relative to J at the start.
         mu_factor: the factor of each barrier update.
         mu_final: the run ends when mu mu_factor < mu_final |phi|.
-        steps_per_stage: optimiser steps per barrier weight (None: 200 for L-BFGS, 500 for Adam).
-        learning_rate: Adam's.
+        steps_per_stage: optimiser steps per barrier weight.
+        learning_rate: the step of a transformation whose learning rate is a hyperparameter
+            (`optax.inject_hyperparams`; None: its own).
     """
 
-    optimiser: str = "lbfgs"
+    transform: Any = eqx.field(static=True, default=BARRIER_LBFGS)
+    label: str = eqx.field(static=True, default="lbfgs")
     mu0: float = 1e-2
     mu_factor: float = 0.2
     mu_final: float = 1e-10
-    steps_per_stage: int | None = None
-    learning_rate: float = 1e-3
+    steps_per_stage: int = 200
+    learning_rate: float | None = None
     driver: ClassVar[str] = "host"
 
     def __check_init__(self):
-        if self.optimiser not in OPTAX_OPTIMISERS:
-            raise ValueError(f"optimiser must be one of {OPTAX_OPTIMISERS}, got {self.optimiser!r}")
-        if self.steps_per_stage is not None and not self.steps_per_stage >= 1:
+        if not isinstance(self.transform, optax.GradientTransformation):
+            raise ValueError(f"transform must be an optax.GradientTransformation, got {type(self.transform).__name__}")
+        if not self.steps_per_stage >= 1:
             raise ValueError(f"steps_per_stage must be >= 1, got {self.steps_per_stage}")
+
+    @classmethod
+    def lbfgs(cls, *, steps_per_stage: int | None = None, **fields) -> "OptaxSolver":
+        """L-BFGS (`BARRIER_LBFGS`), 200 steps per barrier stage by default."""
+        return cls(BARRIER_LBFGS, "lbfgs", steps_per_stage=steps_per_stage or 200, **fields)
+
+    @classmethod
+    def adam(cls, learning_rate: float = 1e-3, *, steps_per_stage: int | None = None, **fields) -> "OptaxSolver":
+        """Adam (`BARRIER_ADAM`) with ``learning_rate``, 500 steps per barrier stage by default."""
+        return cls(BARRIER_ADAM, "adam", steps_per_stage=steps_per_stage or 500, learning_rate=learning_rate,
+                   **fields)
 
     @property
     def name(self) -> str:
-        return self.optimiser
+        return self.label
 
     @property
     def steps(self) -> int:
-        return self.steps_per_stage or (200 if self.optimiser == "lbfgs" else 500)
+        return self.steps_per_stage
 
     def init(self, objective, G0):
         mu = self.mu0 * float(ltr_cost(objective.obj.problem, G0, check=False))
@@ -113,12 +130,11 @@ class OptaxSolver(AbstractDesignSolver):
 
     def step(self, objective, st):
         c = objective.constraints
-        args = (objective.scale, jnp.asarray(st.mu), objective.formulation, c.margin, c.max_pole_magnitude,
-                self.optimiser, self.learning_rate)
+        args = (objective.scale, jnp.asarray(st.mu), objective.formulation, c.margin, c.max_pole_magnitude)
         x = st.x
-        state, fx = _optax_init(objective.obj, x, *args)
+        state, fx = _optax_init(self.transform, objective.obj, x, *args, self.learning_rate)
         for _ in range(self.steps):
-            x, state, fx = _optax_step(objective.obj, x, state, fx, *args)
+            x, state, fx = _optax_step(self.transform, objective.obj, x, state, fx, *args)
         history = st.history + [(float(st.mu), float(fx))]
         done = st.mu * self.mu_factor < self.mu_final * abs(float(fx)) or not np.isfinite(float(fx))
         return _OptaxState(x, fx, st.mu if done else st.mu * self.mu_factor, st.iterations + self.steps, history,

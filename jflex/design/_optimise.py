@@ -118,7 +118,7 @@ def kkt_residual(
     or conjugate pair); where that eigenvalue is about to coalesce with another
     (condition number above `DEFECTIVE_CONDITION`, where it is not
     differentiable), the constraint is replaced by its pair's two cluster
-    constraints (`jflex.design.PAIR_CONSTRAINTS`, `FAST_PAIR_CONSTRAINTS`),
+    constraints (`jflex.design.constraints.PAIR_CONSTRAINTS`, `FAST_PAIR_CONSTRAINTS`),
     each with its own multiplier. The minimum is searched, not solved: for each support,
     the least-squares multipliers of stationarity, scaled by t in (0, 1] on a
     grid of 1000 (the maximum is convex along that ray), and nu = 0; so the
@@ -377,7 +377,7 @@ def preset(
         else:
             plans = [RhoContinuation(BarrierNewton(**{**BARRIER_DEFAULTS, **options}), continued)]
     elif method in ("lbfgs", "adam"):
-        plans = [OptaxSolver(method, **options)]
+        plans = [getattr(OptaxSolver, method)(**options)]
     else:
         plans = [MoerderCalise(max_iterations=options.get("max_iterations", 2000))]
     solver = MultiStart(Portfolio(tuple(plans)) if len(plans) > 1 else plans[0], starts=starts, seed=start_seed)
@@ -476,8 +476,8 @@ def design_compensator(
             that holds the constraints active at the end point (within 1e-2
             of their bound) as equalities and runs trust-region Newton on that
             face with the exact Hessian of the Lagrangian
-            (`jflex.design.face_newton`, at most
-            `jflex.design.ACTIVE_SET_MAX_ITERATIONS` iterations), in up
+            (`jflex.design.constraints.face_newton`, at most
+            `jflex.design.constraints.ACTIVE_SET_MAX_ITERATIONS` iterations), in up
             to `ACTIVE_SET_ROUNDS` rounds: after a round that did not converge,
             a constraint whose multiplier ended negative on a nearly stationary
             face (`RELEASE_STATIONARITY`) is dropped, one that
@@ -485,9 +485,9 @@ def design_compensator(
             nothing to change is restarted once, and a margin eigenvalue about to coalesce
             with another (condition number above `DEFECTIVE_CONDITION`, where
             the face method stalls) is replaced by the pair's cluster
-            constraints (`jflex.design.PAIR_CONSTRAINTS`), and likewise a
+            constraints (`jflex.design.constraints.PAIR_CONSTRAINTS`), and likewise a
             bound eigenvalue by the largest pair's
-            (`jflex.design.FAST_PAIR_CONSTRAINTS`); the result is kept if
+            (`jflex.design.constraints.FAST_PAIR_CONSTRAINTS`); the result is kept if
             J is not higher. It reaches the KKT point that the
             interior point only approaches (paper problem, bound 1000: (2, 2)
             relative KKT residual 9e-5 -> 1.1e-7 in 3395 iterations; (1, 3)

@@ -216,7 +216,7 @@ class Polish(eqx.Module):
     Fields:
         solver: the solver or strategy whose end point is polished.
         polisher: the polishing solver (the default design: `BarrierNewton` at the small barrier weights,
-            `jflex.design.POLISH_OPTIONS`).
+            `jflex.design.solvers.POLISH_OPTIONS`).
     """
 
     solver: Any

@@ -26,10 +26,10 @@ from ..design import (
     margins_from_sigma,
     min_sigma_over_frequency,
     moerder_calise,
-    moerder_calise_fixed_point_test,
     return_difference_sigma,
     stabilising_start,
 )
+from ..design.solvers import moerder_calise_fixed_point_test
 from ..model import paper as _paper
 from ..model import paper_fast_subsystem
 from ._io import save_figure

@@ -1,0 +1,34 @@
+"""The spectral constraints' cluster forms and the active-set (face) method of `jflex.design`: the pair constraints near a coalescence, the face constraints, Newton on a face. `StabilityMargin`, `PoleBound` and `SpectralConstraints` are in `jflex.design`."""
+
+from ._active_set import ACTIVE_SET_MAX_ITERATIONS as ACTIVE_SET_MAX_ITERATIONS
+from ._active_set import BOUND_CONSTRAINTS as BOUND_CONSTRAINTS
+from ._active_set import CLUSTER_FORMS as CLUSTER_FORMS
+from ._active_set import CONSTRAINTS as CONSTRAINTS
+from ._active_set import FACE_TARGET as FACE_TARGET
+from ._active_set import FACE_TOLERANCE as FACE_TOLERANCE
+from ._active_set import FaceConstraints as FaceConstraints
+from ._active_set import FaceResult as FaceResult
+from ._active_set import PAIR_CONSTRAINTS as PAIR_CONSTRAINTS
+from ._active_set import SINGLE_CONSTRAINTS as SINGLE_CONSTRAINTS
+from ._active_set import bound_pair_constraints as bound_pair_constraints
+from ._active_set import constraint_values as constraint_values
+from ._active_set import eigenvalue_conditions as eigenvalue_conditions
+from ._active_set import eigenvalue_derivatives as eigenvalue_derivatives
+from ._active_set import face_constraints as face_constraints
+from ._active_set import face_newton as face_newton
+from ._active_set import face_point as face_point
+from ._active_set import is_closed_pair as is_closed_pair
+from ._active_set import margin_pair_constraints as margin_pair_constraints
+from ._active_set import pair_invariants as pair_invariants
+from ._active_set import project_onto_face as project_onto_face
+from ._active_set import reduce_to_face as reduce_to_face
+from ._constraints import AbstractClusterConstraint as AbstractClusterConstraint
+from ._constraints import AbstractSpectralConstraint as AbstractSpectralConstraint
+from ._constraints import BoundPairProduct as BoundPairProduct
+from ._constraints import BoundPairQ as BoundPairQ
+from ._constraints import CONSTRAINT_TYPES as CONSTRAINT_TYPES
+from ._constraints import DEFECTIVE_CONDITION as DEFECTIVE_CONDITION
+from ._constraints import FAST_PAIR_CONSTRAINTS as FAST_PAIR_CONSTRAINTS
+from ._constraints import MarginPairProduct as MarginPairProduct
+from ._constraints import MarginPairSum as MarginPairSum
+from ._constraints import make_constraint as make_constraint

@@ -1,0 +1,37 @@
+"""The solver machinery of `jflex.design` for those who build or study solvers: the driver's parts, the barrier functions and objectives, the presets and constants of `design_compensator`, and the results in words. The solvers and strategies themselves are in `jflex.design`."""
+
+from ._active_set import FACE_UPDATE as FACE_UPDATE
+from ._active_set import FaceObjective as FaceObjective
+from ._barrier_newton import BarrierObjective as BarrierObjective
+from ._barrier_newton import INTERIOR_UPDATE as INTERIOR_UPDATE
+from ._barrier_newton import autodiff_model as autodiff_model
+from ._barrier_newton import barrier_newton_host as barrier_newton_host
+from ._barrier_newton import barrier_objective as barrier_objective
+from ._barrier_newton import spectral_barrier as spectral_barrier
+from ._iterate import AbstractDesignSolver as AbstractDesignSolver
+from ._iterate import HOST_LOOP_CHUNK as HOST_LOOP_CHUNK
+from ._iterate import SolverOutcome as SolverOutcome
+from ._iterate import loop as loop
+from ._ltr import moerder_calise_gain as moerder_calise_gain
+from ._moerder_calise import MCObjective as MCObjective
+from ._optax_solver import OPTAX_OPTIMISERS as OPTAX_OPTIMISERS
+from ._optax_solver import OptaxObjective as OptaxObjective
+from ._optimise import BARRIER_DEFAULTS as BARRIER_DEFAULTS
+from ._optimise import DEFAULT_PORTFOLIO as DEFAULT_PORTFOLIO
+from ._optimise import FORMULATIONS as FORMULATIONS
+from ._optimise import METHODS as METHODS
+from ._optimise import Objective as Objective
+from ._optimise import POLISH_OPTIONS as POLISH_OPTIONS
+from ._optimise import barrier_newton_run as barrier_newton_run
+from ._optimise import is_feasible as is_feasible
+from ._optimise import moerder_calise_fixed_point_test as moerder_calise_fixed_point_test
+from ._optimise import phi_model as phi_model
+from ._optimise import preset as preset
+from ._optimise import sum_models as sum_models
+from ._solution import RUN_RESULTS as RUN_RESULTS
+from ._solution import describe_event as describe_event
+from ._solution import design_message as design_message
+from ._strategies import ACTIVE_SET_ROUNDS as ACTIVE_SET_ROUNDS
+from ._strategies import CONTINUATION_STAGE_ITERATIONS as CONTINUATION_STAGE_ITERATIONS
+from ._strategies import RELEASE_STATIONARITY as RELEASE_STATIONARITY
+from ._strategies import decades as decades
