@@ -162,6 +162,11 @@ def _eigs_differentiable(problem: LTRProblem, G):
 # --------------------------------------------------------------------------- the constraints
 
 
+def _xp(x):
+    """numpy for a numpy array (host-side tests: no JAX dispatch, no compiled program), jax.numpy otherwise."""
+    return np if isinstance(x, np.ndarray) else jnp
+
+
 def _concrete(x):
     return isinstance(x, (int, float, np.floating, np.integer))
 
@@ -211,11 +216,13 @@ class StabilityMargin(AbstractSpectralConstraint):
         return max(self.margin, 1e-12)
 
     def of_eigenvalues(self, lam):
-        return jnp.max(jnp.real(lam)) + self.margin
+        xp = _xp(lam)
+        return xp.max(xp.real(lam)) + self.margin
 
     def holds(self, lam):
         """Strict: alpha < -margin."""
-        return jnp.max(jnp.real(lam)) < -self.margin
+        xp = _xp(lam)
+        return xp.max(xp.real(lam)) < -self.margin
 
     def value(self, problem, G):
         return jnp.max(jnp.real(_eigs_differentiable(problem, G))) + self.margin
@@ -244,11 +251,13 @@ class PoleBound(AbstractSpectralConstraint):
         _check_bound(self.bound)
 
     def of_eigenvalues(self, lam):
-        return (jnp.max(jnp.abs(lam)) - self.bound) / self.bound
+        xp = _xp(lam)
+        return (xp.max(xp.abs(lam)) - self.bound) / self.bound
 
     def holds(self, lam):
         """Strict: max |lambda| < bound."""
-        return jnp.max(jnp.abs(lam)) < self.bound
+        xp = _xp(lam)
+        return xp.max(xp.abs(lam)) < self.bound
 
     def value(self, problem, G):
         return (jnp.max(jnp.abs(_eigs_differentiable(problem, G))) - self.bound) / self.bound
@@ -360,6 +369,14 @@ def make_constraint(name: str, margin, bound) -> AbstractSpectralConstraint:
     return cls(bound) if cls.single == "pole_magnitude" else cls(margin)
 
 
+@eqx.filter_jit
+def _spectral_summary(problem, G):
+    """The eigen factor of A_c(G), every eigenvalue's condition number and the indices `_tracked` picks: the
+    spectral facts `SpectralConstraints.near_active` decides on, in one compiled call."""
+    factor = eigen_factor(closed_loop(problem, G))
+    return factor, eigenvalue_conditions(factor), _tracked(factor.lam)
+
+
 class SpectralConstraints(eqx.Module):
     """The spectral constraints of one problem: the margin and, optionally, the pole-magnitude bound.
 
@@ -425,13 +442,14 @@ class SpectralConstraints(eqx.Module):
         """The feasibility test: alpha < -margin and max |lambda| < bound; with ``rtol`` > 0 the tolerant
         form alpha <= -margin (1 - rtol), max |lambda| <= bound (1 + rtol). ``margin=False`` tests the bound
         (and alpha < 0 when rtol > 0) only (the shifted formulation)."""
-        re = jnp.max(jnp.real(lam))
+        xp = _xp(lam)
+        re = xp.max(xp.real(lam))
         if rtol == 0.0:
-            ok = (re < -self.margin) if margin else jnp.asarray(True)
+            ok = (re < -self.margin) if margin else xp.asarray(True)
         else:
             ok = (re < 0) & ((re <= -self.margin * (1 - rtol)) if margin else True)
         if self.max_pole_magnitude is not None:
-            rad = jnp.max(jnp.abs(lam))
+            rad = xp.max(xp.abs(lam))
             ok = ok & ((rad < self.max_pole_magnitude) if rtol == 0.0 else (rad <= self.max_pole_magnitude * (1 + rtol)))
         return ok
 
@@ -468,10 +486,9 @@ class SpectralConstraints(eqx.Module):
         ``defective_condition``) and forms a conjugate or real pair with it: then its cluster form (each
         cluster constraint counted if nearly active). ``fn`` is differentiable by JAX.
         """
-        factor = eigen_factor(closed_loop(problem, G))
-        ev = np.asarray(factor.lam)
-        cond = np.asarray(eigenvalue_conditions(factor))
-        k_margin, k_bound = (int(k) for k in _tracked(factor.lam))
+        factor, cond, tracked = _spectral_summary(problem, jnp.asarray(G))
+        ev, cond = np.asarray(factor.lam), np.asarray(cond)
+        k_margin, k_bound = (int(k) for k in tracked)
         out = []
         for single, k in zip(self.singles, (k_margin, k_bound)):
             value = float(single.of_eigenvalues(ev))

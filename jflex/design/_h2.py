@@ -127,9 +127,10 @@ class ControllerStructure(eqx.Module):
         """The shape (n_u + k, n_y + k) of K."""
         return self.n_u + self.order, self.n_y + self.order
 
-    def split(self, K) -> tuple[Array, Array, Array, Array]:
-        """(A_K, B_K, C_K, D_K) of K = [[D_K, C_K], [B_K, A_K]] (empty A_K, B_K, C_K for k = 0)."""
-        K = jnp.asarray(K)
+    def split(self, K, xp=jnp) -> tuple[Array, Array, Array, Array]:
+        """(A_K, B_K, C_K, D_K) of K = [[D_K, C_K], [B_K, A_K]] (empty A_K, B_K, C_K for k = 0); ``xp=numpy``
+        splits a numpy K on the host."""
+        K = xp.asarray(K)
         m, r = self.n_u, self.n_y
         return K[m:, r:], K[m:, :r], K[:m, r:], K[:m, :r]
 
@@ -688,7 +689,7 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
     active = []
     alpha = _abscissa(problems, theta)
     for p in problems:
-        G = p.gain(theta)
+        G = _gain(p, theta)
         for name, fn, value in constraints.near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
             gc = np.asarray(p.basis.T @ jax.grad(fn)(G).ravel())
             active.append((f"{name}" if len(problems) == 1 else f"{name}[{len(active)}]", gc, value))
@@ -706,7 +707,7 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
               else RESULTS.not_stationary)
     G = _gain(first, theta)
     K = -G
-    controller = tuple(np.asarray(x) for x in first.structure.split(K)) if first.structure is not None else ()
+    controller = tuple(np.asarray(x) for x in first.structure.split(K, xp=np)) if first.structure is not None else ()
     poles = np.concatenate([_poles(p, theta) for p in problems])
     return Design(cost=J, h2_norm=float(np.sqrt(J)), controller=controller, theta=np.asarray(theta), G=G,
                   kkt=kkt["kkt"], stationarity=kkt["stationarity"], complementarity=kkt["complementarity"],
