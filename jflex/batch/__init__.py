@@ -4,6 +4,7 @@ from ._multimodel import BATCH_DEFAULTS as BATCH_DEFAULTS
 from ._multimodel import BATCH_SOLVER as BATCH_SOLVER
 from ._multimodel import gain_schedule as gain_schedule
 from ._multimodel import multi_model_design as multi_model_design
+from ._files import atomic_write as atomic_write
 from ._sharding import BATCH_AXIS as BATCH_AXIS
 from ._sharding import batch_map as batch_map
 from ._sharding import several_cpu_devices as several_cpu_devices

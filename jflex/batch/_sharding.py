@@ -27,6 +27,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ._files import atomic_write
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 BATCH_AXIS = "batch"
@@ -175,9 +177,8 @@ def _checksum(arrays: dict[str, np.ndarray]) -> str:
 def _save_chunk(path: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
     """Write a chunk and its metadata (with the checksum of its arrays) atomically."""
     meta = dict(meta, checksum=_checksum(arrays))
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays, **{CHUNK_META_KEY: np.asarray(json.dumps(meta, sort_keys=True))})
-    os.replace(tmp, path)
+    with atomic_write(path, "wb") as f:
+        np.savez(f, **arrays, **{CHUNK_META_KEY: np.asarray(json.dumps(meta, sort_keys=True))})
 
 
 def _load_chunk(path: str, meta: dict) -> tuple[dict[str, np.ndarray] | None, str]:
@@ -206,10 +207,8 @@ def _load_chunk(path: str, meta: dict) -> tuple[dict[str, np.ndarray] | None, st
 
 
 def _write_manifest(path: str, manifest: dict) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
+    with atomic_write(path) as f:
         json.dump(manifest, f)
-    os.replace(tmp, path)
 
 
 def run_chunked(

@@ -8,6 +8,7 @@ from ._design_report import paper_fast_design_section as paper_fast_design_secti
 from ._design_report import write_fig2 as write_fig2
 from ._identify_report import identification_markdown as identification_markdown
 from ._identify_report import identification_section as identification_section
+from ._io import save_figure as save_figure
 from ._io import to_jsonable as to_jsonable
 from ._io import write_csv as write_csv
 from ._model_report import design_markdown as design_markdown

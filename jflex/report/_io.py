@@ -1,4 +1,5 @@
-"""File output shared by the report, the CLI, experiments and benchmarks: JSON-safe values, atomic CSV."""
+"""File output shared by the report, the CLI, experiments and benchmarks: JSON-safe values, CSV and figures
+written atomically (`jflex.batch.atomic_write`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import os
 from typing import Any
 
 import numpy as np
+
+from ..batch import atomic_write
 
 
 def to_jsonable(value: Any) -> Any:
@@ -50,12 +53,10 @@ def write_csv(path: str | os.PathLike, rows: list[dict], fieldnames: list[str] |
             raise ValueError("write_csv needs rows or fieldnames")
         fieldnames = list(rows[0])
     path = os.fspath(path)
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
+    with atomic_write(path, newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(fieldnames))
         writer.writeheader()
         writer.writerows(rows)
-    os.replace(tmp, path)
     return path
 
 
@@ -73,6 +74,10 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> str:
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    path = os.fspath(path)
+    try:
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, dpi=dpi, format=os.path.splitext(path)[1][1:] or None)
+    finally:
+        plt.close(fig)
     return os.path.basename(os.fspath(path))

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..model import ArmParams, arm_model, two_time_scale
 from ..model import paper as _paper
+from ..batch import atomic_write
 from ._io import to_jsonable
 
 
@@ -216,10 +217,8 @@ def write_report(out_dir: str, sections: dict, markdown_parts: list[str]) -> tup
     os.makedirs(out_dir, exist_ok=True)
     json_path = os.path.join(out_dir, "report.json")
     md_path = os.path.join(out_dir, "report.md")
-    tmp = json_path + ".tmp"
-    with open(tmp, "w") as f:
+    with atomic_write(json_path) as f:
         json.dump(to_jsonable(sections), f, indent=2)
-    os.replace(tmp, json_path)
     header = [
         "# jflex reproduction report",
         "",
@@ -228,6 +227,6 @@ def write_report(out_dir: str, sections: dict, markdown_parts: list[str]) -> tup
         "differ, docs/reproduction.md in the jflex repository says why as far as it is known.",
         "",
     ]
-    with open(md_path, "w") as f:
+    with atomic_write(md_path) as f:
         f.write("\n".join(header + markdown_parts) + "\n")
     return json_path, md_path

@@ -8,6 +8,7 @@ import os
 import numpy as np
 
 from ..batch import (
+    atomic_write,
     SWEEP_CSV_COLUMNS,
     SweepResult,
     nominal_designs,
@@ -141,7 +142,7 @@ def sweep_command(
     plot_path = plot_sweep(os.path.join(out_dir, "sweep_q2.png"), results)
     lines = [summarise_sweep(name, res) for name, res in results.items()]
     summary_path = os.path.join(out_dir, "sweep_q2.txt")
-    with open(summary_path, "w") as f:
+    with atomic_write(summary_path) as f:
         f.write("\n".join(lines) + "\n")
     if progress:
         print("\n".join(lines))
