@@ -52,6 +52,7 @@ from ._ltr_derivatives import derivatives, eigen_factor
 from ._optimise import kkt_from_gradients
 from ._plant import Plant
 from ._solution import RESULTS, ZERO_NOTE, Design
+from ._starts import shift_continuation, shift_stage_options
 
 
 # --------------------------------------------------------------------------- structure
@@ -457,17 +458,10 @@ def _abscissa(problems, theta):
 
 
 def _stabilise_theta(problems, theta, target, *, max_stages=60, inner=25):
-    """Shift continuation (as `jflex.design.stabilising_start`) on theta: (theta, success)."""
-    options = (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
-               ("mu_factor", 1.0), ("mu_final", 0.0))
-    for _ in range(max_stages):
-        alpha = _abscissa(problems, theta)
-        if alpha < target:
-            return theta, True
-        c = alpha + max(0.1 * abs(alpha), 0.05)
-        theta = barrier_newton_host(_stabilise_theta_model, (problems, jnp.asarray(c)), theta, jnp.asarray(0.0),
-                                     options).G
-    return theta, _abscissa(problems, theta) < target
+    """`jflex.design.stabilising_start`'s shift continuation on theta: (theta, success)."""
+    return shift_continuation(lambda th: _abscissa(problems, th), lambda th, c: barrier_newton_host(
+        _stabilise_theta_model, (problems, c), th, jnp.asarray(0.0), shift_stage_options(inner)).G,
+        theta, target, max_stages)
 
 
 # --------------------------------------------------------------------------- result and design

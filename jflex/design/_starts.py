@@ -63,13 +63,41 @@ def stabilising_start(
     def abscissa(G):
         return max(float(spectral_abscissa(closed_loop(p, G))) for p in problems)
 
+    return shift_continuation(abscissa, lambda G, c: barrier_newton_host(
+        _stabilise_model, (problems, c), G, jnp.asarray(0.0), shift_stage_options(inner)).G,
+        G, target_abscissa, max_stages)
+
+
+def shift_continuation(abscissa, stage, x, target: float, max_stages: int):
+    """The shift continuation of `stabilising_start`, for any parametrisation x of the gain (G itself, or the
+    free parameters theta of an `jflex.design.H2Problem`).
+
+    While alpha(x) >= target (at most ``max_stages`` times): c = alpha + max(0.1 |alpha|, 0.05), and
+    x = stage(x, c), a few trust-region Newton steps on the log trace barrier at shift c (finite iff alpha < c).
+
+    Arguments:
+        abscissa: x -> alpha (a float; the largest over several plants).
+        stage: (x, c) -> x.
+        x: the start.
+        target: the abscissa to get below.
+        max_stages: the number of shift updates at most.
+
+    Returns:
+        (x, success).
+    """
     for _ in range(max_stages):
-        alpha = abscissa(G)
-        if alpha < target_abscissa:
-            return G, True
-        c = alpha + max(0.1 * abs(alpha), 0.05)
-        G = _stabilise_stage(problems, G, jnp.asarray(c), inner)
-    return G, abscissa(G) < target_abscissa
+        alpha = abscissa(x)
+        if alpha < target:
+            return x, True
+        x = stage(x, jnp.asarray(alpha + max(0.1 * abs(alpha), 0.05)))
+    return x, abscissa(x) < target
+
+
+def shift_stage_options(inner: int) -> tuple:
+    """The `BarrierNewton` options of one shift stage: ``inner`` steps at one weight (the barrier is the
+    whole objective: mu unused)."""
+    return (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
+            ("mu_factor", 1.0), ("mu_final", 0.0))
 
 
 #: Spread of the log-normal perturbations of `perturbed_starts` (G * exp(spread * N(0, 1)) entrywise).
@@ -147,11 +175,5 @@ def _stabilise_model(problems, c):
 
     return sum_models([functools.partial(one, p) for p in problems])
 
-
-def _stabilise_stage(problems, G, c, inner):
-    options = (("inner_tol", 1e-10), ("max_inner", inner), ("max_iterations", inner), ("max_stages", 1),
-               ("mu_factor", 1.0), ("mu_final", 0.0))
-    st = barrier_newton_host(_stabilise_model, (problems, c), G, jnp.asarray(0.0), options)
-    return st.G
 
 
