@@ -28,7 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+
 
 from ..control import FastGain, fast_gain
 from ..design import (
@@ -48,13 +48,13 @@ from ..design import (
     stabilising_start,
 )
 from ..design.constraints import DEFECTIVE_CONDITION
+from ..design.solvers import verdict
 from ..design.solvers import Objective, barrier_newton_run, is_feasible, phi_model, sum_models
 from ..linalg import spectral_abscissa
 from ..model import ArmModel, ArmParams, arm_model, fast_subsystem, two_time_scale
 from ..model import paper as _paper
 from ._sharding import batch_map
 from ._sweep import (
-    SweepResult,
     check_grid,
     scaled_fast_subsystem,
     sweep,
@@ -356,9 +356,7 @@ def multi_model_design(
             for name, fn, value in SpectralConstraints(float(margin)).near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
                 active.append((f"{name}[{i}]", np.asarray(jax.grad(fn)(G)).ravel(), value))
         kkt = kkt_from_gradients(np.asarray(G).ravel(), grad, objective, active)
-    converged = feasible and trustworthy and kkt["kkt"] <= tol
-    result = (RESULTS.successful if converged else RESULTS.infeasible if not feasible
-              else RESULTS.untrustworthy_cost if not trustworthy else RESULTS.not_stationary)
+    converged, result = verdict(feasible, trustworthy, kkt["kkt"], tol)
     fine = np.linspace(-np.pi, np.pi, 361) if check_grid_q2 is None else np.asarray(check_grid_q2, dtype=float)
     check = None
     stable = False

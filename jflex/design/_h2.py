@@ -35,7 +35,6 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Sequence
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -51,7 +50,7 @@ from ._ltr import LTRProblem, closed_loop
 from ._ltr_derivatives import derivatives, eigen_factor
 from ._optimise import kkt_from_gradients
 from ._plant import Plant
-from ._solution import RESULTS, ZERO_NOTE, Design
+from ._solution import RESULTS, ZERO_NOTE, Design, cost_confirmed, verdict
 from ._starts import shift_continuation, shift_stage_options
 
 
@@ -695,10 +694,9 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
         trustworthy = True
     else:
         kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
-        trustworthy = J > 0 and abs(J_sign - J) <= 1e-6 * J
-    converged = trustworthy and kkt["kkt"] <= tol
-    result = (RESULTS.successful if converged else RESULTS.untrustworthy_cost if not trustworthy
-              else RESULTS.not_stationary)
+        trustworthy = cost_confirmed(J, J_sign)
+    # the end point is feasible: every start is stabilised and every accepted step keeps the constraints
+    converged, result = verdict(True, trustworthy, kkt["kkt"], tol)
     G = _gain(first, theta)
     K = -G
     controller = tuple(np.asarray(x) for x in first.structure.split(K, xp=np)) if first.structure is not None else ()

@@ -61,7 +61,7 @@ from ._barrier_newton import (  # noqa: F401
 from ._iterate import HOST_LOOP_CHUNK  # noqa: F401
 from ._moerder_calise import MoerderCalise, moerder_calise, moerder_calise_fixed_point_test  # noqa: F401
 from ._optax_solver import OptaxSolver
-from ._solution import RESULTS, Design
+from ._solution import RESULTS, Design, cost_confirmed, verdict
 from ._starts import (  # noqa: F401
     DEFAULT_STARTS,
     START_SPREAD,
@@ -200,14 +200,11 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
         shift = margin if formulation == "shifted" else 0.0
         kkt = kkt_residual(problem, G, margin=margin, max_pole_magnitude=max_pole_magnitude, shift=shift)
         cost = check["cost"]
-        trustworthy = (abs(check["cost_sign"] - cost) <= 1e-6 * abs(cost) and check["residual_L"] < 1e-8
-                       and cost > 0)
+        trustworthy = cost_confirmed(cost, check["cost_sign"]) and check["residual_L"] < 1e-8
     else:
         check, kkt, cost, trustworthy = {}, dict(kkt=np.inf, stationarity=np.inf, complementarity=np.inf,
                                                    multipliers={}, active=[]), np.inf, False
-    converged = feasible and trustworthy and kkt["kkt"] <= tol
-    result = (RESULTS.successful if converged else RESULTS.infeasible if not feasible
-              else RESULTS.untrustworthy_cost if not trustworthy else RESULTS.not_stationary)
+    converged, result = verdict(feasible, trustworthy, kkt["kkt"], tol)
     return Design(
         cost=float(cost), h2_norm=float(np.sqrt(cost)), controller=ltr_controller(problem.structure, N, P_w),
         theta=np.asarray(G).ravel(), G=G, kkt=float(kkt["kkt"]), stationarity=float(kkt["stationarity"]),

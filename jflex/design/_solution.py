@@ -359,6 +359,24 @@ def describe_event(kind: str, e: dict, formulation: str = "margin") -> list[str]
     return [f"{kind}: {e}"]
 
 
+#: Two Lyapunov solvers' J must agree to this (relative) for a design's cost to count as confirmed.
+COST_AGREEMENT = 1e-6
+
+
+def cost_confirmed(J: float, J_other: float) -> bool:
+    """Whether J > 0 and an independent solve's J agrees with it to `COST_AGREEMENT` (relative)."""
+    return bool(J > 0 and abs(J_other - J) <= COST_AGREEMENT * abs(J))
+
+
+def verdict(feasible: bool, trustworthy: bool, kkt: float, tol: float) -> tuple[bool, RESULTS]:
+    """(converged, result) of every design's certificate: converged only for a feasible point with a
+    confirmed cost and a relative KKT residual at most ``tol``; otherwise the first reason that fails."""
+    converged = bool(feasible and trustworthy and kkt <= tol)
+    result = (RESULTS.successful if converged else RESULTS.infeasible if not feasible
+              else RESULTS.untrustworthy_cost if not trustworthy else RESULTS.not_stationary)
+    return converged, result
+
+
 #: The note of a design whose J is zero to rounding (`jflex.h2_design`): a global minimum, since J >= 0.
 ZERO_NOTE = "J = 0 to rounding: the disturbance does not reach z in closed loop (a global minimum)"
 

@@ -35,3 +35,8 @@ from ._strategies import ACTIVE_SET_ROUNDS as ACTIVE_SET_ROUNDS
 from ._strategies import CONTINUATION_STAGE_ITERATIONS as CONTINUATION_STAGE_ITERATIONS
 from ._strategies import RELEASE_STATIONARITY as RELEASE_STATIONARITY
 from ._strategies import decades as decades
+from ._solution import COST_AGREEMENT as COST_AGREEMENT
+from ._solution import cost_confirmed as cost_confirmed
+from ._solution import verdict as verdict
+from ._starts import shift_continuation as shift_continuation
+from ._starts import shift_stage_options as shift_stage_options
