@@ -168,3 +168,77 @@ def test_design_compensator_refuses_bad_options_before_running(kwargs, fragment)
     problem = jflex.design.paper_ltr_problem(plant, (2, 2))
     with pytest.raises(ValueError, match=fragment):
         jflex.design_compensator(problem, **kwargs)
+
+
+# --------------------------------------------------------------------------- plants, H2 designs, files, tuning
+
+_HE1 = None
+
+
+def _he1():
+    global _HE1
+    if _HE1 is None:
+        _HE1 = jflex.compleib.load("HE1")
+    return _HE1
+
+
+class _ComplexSystem:
+    """A state-space object with a complex A (python-control itself casts to real with a warning only)."""
+
+    dt = 0
+    A = np.array([[-1.0 + 1.0j]])
+    B = np.array([[1.0, 1.0]])
+    C = np.array([[1.0], [1.0]])
+    D = np.zeros((2, 2))
+
+
+class _DescriptorSystem(_ComplexSystem):
+    A = np.array([[-1.0]])
+    E = np.array([[2.0]])
+
+
+@pytest.mark.parametrize("call, fragment", [
+    (lambda: jflex.h2_design(_he1(), order=float("nan")), "order must be finite"),
+    (lambda: jflex.h2_design(_he1(), order=1e300), "order must be >= 0 and <= 4"),
+    (lambda: jflex.h2_design(_he1(), K0=np.full((2, 1), np.nan)), "K0 must be finite"),
+    (lambda: jflex.Plant.from_statespace(__import__("control").tf([1], [1, 2, 1]), n_w=1, n_z=1),
+     "got TransferFunction: convert it"),
+    (lambda: jflex.Plant.from_statespace(_ComplexSystem(), n_w=1, n_z=1), "A has complex entries"),
+    (lambda: jflex.Plant.from_statespace(_DescriptorSystem(), n_w=1, n_z=1), "descriptor system"),
+    (lambda: jflex.Plant(A=np.zeros((0, 0)), B1=np.zeros((0, 1)), B2=np.zeros((0, 1)), C1=np.zeros((1, 0)),
+                         C2=np.zeros((1, 0))), "at least one state"),
+    (lambda: jflex.tuning.CostSettings(stability_margin=-1.0), "stability_margin must be >= 0"),
+    (lambda: jflex.tune(jflex.ArmParams.paper_mu(), None, [jflex.Scenario((0.1, 0.2), (0.1, 0.2), 1.0, 2.0)]),
+     r"holds still \(q_start = q_end"),
+], ids=["order-nan", "order-huge", "K0-nan", "transfer-function", "complex", "descriptor", "no-states",
+        "negative-stability-margin", "hold-still"])
+def test_design_and_tuning_inputs_are_named(call, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        call()
+
+
+def _motion_csv(path, t, prefix=""):
+    rows = ["t,u1,u2,q1,q2,tip_x,tip_y"] + [f"{float(ti)!r},0,0,0,0,1,0" for ti in t]
+    path.write_text(prefix + "\n".join(rows) + "\n", encoding="utf-8")
+    return path
+
+
+def test_motion_csv_problems_are_named(tmp_path):
+    # A byte-order mark before the header (as spreadsheet programs write UTF-8) is read as it should be.
+    data = jflex.MotionData.from_csv(_motion_csv(tmp_path / "bom.csv", [0.0, 1e-3, 2e-3], prefix="\ufeff"))
+    assert data.n_samples == 3
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    with pytest.raises(ValueError, match="empty file"):
+        jflex.MotionData.from_csv(empty)
+    header_only = tmp_path / "header.csv"
+    header_only.write_text("t,u1,u2,q1,q2,tip_x,tip_y\n")
+    with pytest.raises(ValueError, match="no samples"):
+        jflex.MotionData.from_csv(header_only)
+    semicolon = tmp_path / "semicolon.csv"
+    semicolon.write_text("t;u1;u2;q1;q2;tip_x;tip_y\n0;0;0;0;0;1;0\n")
+    with pytest.raises(ValueError, match="separated by ';'"):
+        jflex.MotionData.from_csv(semicolon)
+    # Absolute timestamps (t = 1e9 s + k ms) lose the spacing's digits in float64: the error says so.
+    with pytest.raises(ValueError, match=r"absolute timestamps.*t - t\[0\]"):
+        jflex.MotionData.from_csv(_motion_csv(tmp_path / "abs.csv", 1e9 + 1e-3 * np.arange(5)))

@@ -213,7 +213,7 @@ def h2_problem(plant: Plant, order: int = 0, *, structure: ControllerStructure |
         raise ValueError(f"h2_problem needs a jflex.Plant, got {type(plant).__name__}")
     d = plant.dimensions
     if structure is None:
-        order = check_option("order", order, lower=0, integer=True)
+        order = check_option("order", order, lower=0, upper=max(d["n_x"], 1), integer=True)
         structure = ControllerStructure.full(d["n_u"], d["n_y"], int(order))
     if (structure.n_u, structure.n_y) != (d["n_u"], d["n_y"]):
         raise ValueError(f"the structure is for n_u, n_y = {structure.n_u}, {structure.n_y}; the plant has "
@@ -499,7 +499,8 @@ def h2_design(
         plant: a `Plant` or an `H2Problem` (e.g. the paper's LTR problem, `h2_problem_from_ltr`), or a
             list of them with the same gain shape and free parameters (one controller for all: the
             multi-model design). ``order`` and ``structure`` apply to the plants, not to a problem.
-        order: the controller order k >= 0.
+        order: the controller order, 0 <= k <= n_x (a full-order controller, k = n_x, attains the H2
+            optimum, so a larger order only adds redundant states).
         margin: the stability margin (> 0): every closed-loop pole with Re lambda <= -margin.
         max_pole_magnitude: optional bound on every closed-loop |lambda|.
         structure: a `ControllerStructure` (default: every entry of K free).
@@ -615,6 +616,8 @@ def _starts(problems, K0, starts, seed, margin, max_pole_magnitude):
         K0 = np.asarray(K0, dtype=float)
         if K0.shape != first.n_gains:
             raise ValueError(f"K0 must have shape {first.n_gains}, got {K0.shape}")
+        if not np.all(np.isfinite(K0)):
+            raise ValueError("K0 must be finite (it has NaN or infinite entries)")
         candidates.append(np.asarray(first.parameters(-K0)))
     while len(candidates) < starts:
         candidates.append(H2_START_SCALE * rng.normal(size=first.n_parameters))

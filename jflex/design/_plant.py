@@ -58,6 +58,9 @@ class Plant(eqx.Module):
                 raise ValueError(f"Plant.{label} has shape {M.shape}: its {'rows' if axis == 0 else 'columns'} "
                                  f"must match A's {nx} states")
         nw, nu, nz, ny = B1.shape[1], B2.shape[1], C1.shape[0], C2.shape[0]
+        if A.shape[0] == 0:
+            raise ValueError("Plant needs at least one state (n_x >= 1): a static map has no H2 norm to minimise "
+                             "over a dynamic controller (its closed loop is D11 + D12 D_K D21)")
         if nu == 0 or ny == 0:
             raise ValueError(f"Plant needs at least one control and one measurement, got n_u = {nu}, n_y = {ny}")
 
@@ -139,10 +142,23 @@ class Plant(eqx.Module):
         Raises:
             ValueError: a discrete-time system, n_w or n_z out of range, or D22 != 0.
         """
+        if not all(hasattr(sys, k) for k in "ABCD"):
+            hint = (": convert it to a state-space realisation first, e.g. control.ss(sys)"
+                    if type(sys).__name__ == "TransferFunction" else "")
+            raise ValueError(f"Plant.from_statespace needs a state-space system (A, B, C, D), got "
+                             f"{type(sys).__name__}{hint}")
         dt = getattr(sys, "dt", 0)
         if dt not in (0, None):
             raise ValueError(f"Plant.from_statespace needs a continuous-time system, got dt = {dt}")
-        A, B, C, D = (np.asarray(getattr(sys, k), dtype=float) for k in "ABCD")
+        raw = {k: np.asarray(getattr(sys, k)) for k in "ABCD"}
+        for k, M in raw.items():
+            if np.iscomplexobj(M) and np.any(np.imag(M) != 0):
+                raise ValueError(f"Plant.from_statespace: {k} has complex entries; jflex designs real plants")
+        E = getattr(sys, "E", None)
+        if E is not None and not (np.shape(E) == raw["A"].shape and np.allclose(np.asarray(E), np.eye(len(E)))):
+            raise ValueError("Plant.from_statespace: a descriptor system (E != I) is not supported; give E^-1 A, "
+                             "E^-1 B where E is invertible")
+        A, B, C, D = (np.real(raw[k]).astype(float) for k in "ABCD")
         m, p = B.shape[1], C.shape[0]
         for label, k, total in (("n_w", n_w, m), ("n_z", n_z, p)):
             if not (isinstance(k, (int, np.integer)) and 0 < k < total):

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import io
 import pathlib
 
 import equinox as eqx
@@ -99,8 +100,12 @@ class MotionData(eqx.Module):
         if not np.all(steps > 0):
             raise ValueError("MotionData.t must be strictly increasing")
         if np.max(np.abs(steps - steps.mean())) > UNIFORM_RTOL * steps.mean():
+            t0, span = float(np.asarray(self.t)[0]), float(np.asarray(self.t)[-1] - np.asarray(self.t)[0])
+            hint = (f"; t starts at {t0:.6g} s: absolute timestamps keep too few digits for the spacing in float64, "
+                    "give the times relative to the start (t - t[0]) as recorded"
+                    if abs(t0) > 1e3 * max(span, 1e-300) else "")
             raise ValueError(f"MotionData.t must be uniformly sampled (spacing varies from {steps.min():.6g} "
-                             f"to {steps.max():.6g} s)")
+                             f"to {steps.max():.6g} s){hint}")
         self.q_std = _std("MotionData.q_std", q_std)
         self.tip_std = _std("MotionData.tip_std", tip_std)
         if (self.q_std is None) != (self.tip_std is None):
@@ -135,13 +140,22 @@ class MotionData(eqx.Module):
             ValueError: a required column missing, or the checks of the constructor.
         """
         path = pathlib.Path(path)
-        table = np.genfromtxt(path, delimiter=",", names=True, dtype=np.float64, encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # utf-8-sig: a byte-order mark (spreadsheet export) is dropped
+        header = next((line for line in text.splitlines() if line.strip()), None)
+        if header is None:
+            raise ValueError(f"{path}: empty file; a motion CSV needs a header row {list(CSV_COLUMNS)} and samples")
+        if ";" in header and "," not in header:
+            raise ValueError(f"{path}: the columns are separated by ';'; jflex reads comma-separated CSV with '.' "
+                             "as the decimal point (export with ',' as the separator)")
+        table = np.genfromtxt(io.StringIO(text), delimiter=",", names=True, dtype=np.float64)
         names = table.dtype.names or ()
         missing = [c for c in CSV_COLUMNS if c not in names]
         if missing:
             raise ValueError(f"{path}: missing column(s) {missing}; a motion CSV needs {list(CSV_COLUMNS)}, "
                              f"found {list(names)}")
         table = np.atleast_1d(table)
+        if table.size == 0:
+            raise ValueError(f"{path}: a header and no samples")
         col = {c: np.asarray(table[c], dtype=np.float64) for c in CSV_COLUMNS}
         return cls(
             col["t"],

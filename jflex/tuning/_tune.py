@@ -72,7 +72,7 @@ from ..model import (
 )
 from ..model import paper as _paper
 from ..sim import Merson, loop_matrices, simulate
-from ..validation import check_option
+from ..validation import check_option, is_concrete
 from ._scenario import Scenario, stack_scenarios
 
 OBJECTIVES = ("tip_error", "tip_vibration", "elastic_energy")
@@ -147,7 +147,7 @@ class CostSettings(eqx.Module):
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
         check_option("torque_weight", self.torque_weight, lower=0.0)
         check_option("dt_control", self.dt_control, lower=0.0, strict_lower=True)
-        check_option("stability_margin", self.stability_margin)
+        check_option("stability_margin", self.stability_margin, lower=0.0)
         check_option("stability_weight", self.stability_weight, lower=0.0)
         check_option("path_points", self.path_points, lower=1, integer=True)
 
@@ -468,6 +468,10 @@ def tune(
     held_out = _check_scenarios("held_out", held_out)
     if not scenarios:
         raise ValueError("tune needs at least one scenario")
+    for i, s in enumerate(scenarios):
+        if is_concrete(s.q_start) and np.array_equal(np.asarray(s.q_start), np.asarray(s.q_end)):
+            raise ValueError(f"scenarios[{i}] holds still (q_start = q_end = {np.asarray(s.q_start).tolist()}): its "
+                             "cost is zero for every gain and F takes its log; tune on manoeuvres that move")
     if controller0 is None:
         controller0 = ltr_controller(params, **(design_options or {}))
 

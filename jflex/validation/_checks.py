@@ -148,10 +148,10 @@ def check_option(name: str, value, *, lower: float | None = None, upper: float |
             hasattr(value, "shape") and np.shape(value) == () and is_concrete(value)):
         raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
     number = float(value)
-    if integer and number != int(number):
-        raise TypeError(f"{name} must be an integer, got {value}")
     if not math.isfinite(number):
         raise ValueError(f"{name} must be finite, got {value}")
+    if integer and number != int(number):
+        raise TypeError(f"{name} must be an integer, got {value}")
     check_range(name, np.asarray(number), lower=lower, upper=upper, strict_lower=strict_lower)
     return int(number) if integer else number
 
