@@ -368,3 +368,25 @@ def test_readme_statespace_example():
     assert np.max(np.abs(D_K)) == 0.0
     assert h2_python_control(plant, design.K, 2) == pytest.approx(design.h2_norm, rel=1e-8)
     assert design.h2_norm == pytest.approx(1.5201, abs=5e-5)
+
+
+def test_infinite_h2_norm_is_never_certified_finite():
+    """D11 + D12 D_K D21 = 0 must hold exactly (to rounding) for a finite H2 norm. (a) D11 = [1e8, 1e8 + 5e-4]
+    with one scalar D_K: the least-squares residual 2.5e-4 is 1e4 times the rounding of those numbers (about
+    2e-8), so the norm is infinite for every controller (a tolerance relative to D11 alone, 1e-10 x 1e8, let it
+    pass). (b) D12 = 0 and D11 = 1e-13: no controller reaches D11, so it must be exactly 0. (c) The same plant as
+    (a) with D11 = [1e8, 1e8] is solvable (D_K = -1e8): accepted."""
+    A, B = -np.eye(1), np.ones((1, 1))
+
+    def plant(D11, D12):
+        return jflex.Plant(A=A, B1=B, B2=B, C1=np.ones((2, 1)), C2=np.ones((1, 1)), D11=np.asarray(D11),
+                           D12=np.asarray(D12), D21=np.ones((1, 1)))
+
+    with pytest.raises(ValueError, match="infinite for every controller"):
+        h2_problem(plant([[1e8], [1e8 + 5e-4]], [[1.0], [1.0]]), 0)
+    with pytest.raises(ValueError, match="infinite for every controller"):
+        h2_problem(plant([[1e-13], [0.0]], [[0.0], [0.0]]), 0)
+    problem = h2_problem(plant([[1e8], [1e8]], [[1.0], [1.0]]), 0)
+    assert problem.n_parameters == 0
+    K = -np.asarray(problem.gain(jnp.zeros(0)))
+    np.testing.assert_allclose(K, [[-1e8]], rtol=1e-15)

@@ -239,19 +239,28 @@ def h2_problem(plant: Plant, order: int = 0, *, structure: ControllerStructure |
 
     d0 = feedthrough(g0)
     T = np.stack([feedthrough(g0 + E[:, i]) - d0 for i in range(E.shape[1])], axis=1) if E.shape[1] else None
-    scale = max(1.0, float(np.max(np.abs(D11))) if D11.size else 1.0)
     if T is not None and np.max(np.abs(T), initial=0.0) > 0:
         theta_p = np.linalg.lstsq(T, -d0, rcond=None)[0]
-        if np.max(np.abs(d0 + T @ theta_p), initial=0.0) > 1e-10 * scale:
+        # Solvable iff the least-squares residual is rounding: FEEDTHROUGH_ROUNDING eps times the sizes of the
+        # terms that cancel in it (relative to D11 alone, a residual of 5e-4 beside D11 = 1e8 passed as zero).
+        residual = np.max(np.abs(d0 + T @ theta_p), initial=0.0)
+        rounding = FEEDTHROUGH_ROUNDING * np.finfo(float).eps * (
+            np.max(np.abs(d0), initial=0.0) + np.max(np.abs(T)) * np.sum(np.abs(theta_p)))
+        if residual > rounding:
             raise ValueError(_INFINITE_H2.format(name=plant.name or "the plant", k=k))
         g0 = g0 + E @ theta_p
         E = E @ _null_space(T)
-    elif np.max(np.abs(d0), initial=0.0) > 1e-12 * scale:
+    elif np.any(d0 != 0):
+        # No free gain reaches D_c (D12 = 0, D21 = 0 or a structure that fixes D_K): D11 itself must vanish.
         raise ValueError(_INFINITE_H2.format(name=plant.name or "the plant", k=k))
     f = jnp.asarray
     return H2Problem(f(A_aug), f(B_aug), f(C_aug), f(B1_aug), f(D21_aug), f(C1_aug), f(D12_aug), f(E), f(g0),
                      plant, structure)
 
+
+#: The feedthrough equation D11 + D12 D_K D21 = 0 counts as solved when its least-squares residual is at most this
+#: many machine epsilons times the sizes of its terms (`h2_problem`).
+FEEDTHROUGH_ROUNDING = 1e3
 
 _INFINITE_H2 = ("the H2 norm of {name} is infinite for every controller of this structure (order {k}): "
                 "D11 + D12 D_K D21 = 0 has no solution D_K")
