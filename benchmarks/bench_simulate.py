@@ -37,9 +37,6 @@ import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
 
 import jflex  # noqa: E402
-# TODO(public API): the autodiff-of-kinematics reference `_accelerations_autodiff` is not public;
-# export it (e.g. as `jflex.model.accelerations_autodiff`) and drop this private import.
-from jflex.model._dynamics import _accelerations_autodiff  # noqa: E402
 from jflex.control import fast_design, paper_controllers  # noqa: E402
 from jflex.report import write_csv  # noqa: E402
 from jflex.sim import simulate  # noqa: E402
@@ -92,7 +89,8 @@ def bench_rhs(model, batch, n_evals=2000):
     ys = y1 + 0.01 * jnp.asarray(rng.normal(size=(batch, y1.size)))
     u = jnp.array([0.3, -0.2])
     out = {}
-    for name, acc in (("closed form", jflex.model.accelerations), ("autodiff reference", _accelerations_autodiff)):
+    for name, acc in (("closed form", jflex.model.accelerations),
+                      ("autodiff reference", jflex.model.accelerations_autodiff)):
         def field(y, acc=acc):
             return jnp.concatenate([y[6:12], acc(model, y[:6], y[6:12], u), (u @ y[6:8])[None]])
 

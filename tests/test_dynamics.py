@@ -97,7 +97,7 @@ def test_closed_form_matches_autodiff_kinematics(arm, request, rng):
         reference = (
             _dynamics._mass_matrix_autodiff(model, th),
             _dynamics._nonlinear_forces_autodiff(model, th, thd),
-            _dynamics._accelerations_autodiff(model, th, thd, uu),
+            jflex.model.accelerations_autodiff(model, th, thd, uu),
             _dynamics._gravity_potential_points(model, th),
         )
         return fast, reference

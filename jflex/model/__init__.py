@@ -8,6 +8,7 @@ from ._dynamics import ArmModel as ArmModel
 from ._dynamics import DynamicsTerms as DynamicsTerms
 from ._dynamics import InertiaIntegrals as InertiaIntegrals
 from ._dynamics import accelerations as accelerations
+from ._dynamics import accelerations_autodiff as accelerations_autodiff
 from ._dynamics import arm_model as arm_model
 from ._dynamics import dynamics_terms as dynamics_terms
 from ._dynamics import elastic_energy as elastic_energy

@@ -469,8 +469,20 @@ def _accelerations(model: ArmModel, theta, theta_dot, u):
 
 
 @jax.jit
-def _accelerations_autodiff(model: ArmModel, theta, theta_dot, u):
-    """theta_ddot from the autodiff reference M and h."""
+def accelerations_autodiff(model: ArmModel, theta, theta_dot, u) -> Float[Array, "6"]:
+    """theta_ddot of eq. (3) from the autodiff reference: M and h by automatic differentiation of the kinetic
+    energy of the kinematics (eq. 1, 2), not the closed form of `accelerations`; a cross-check and its timing
+    reference (benchmarks/bench_simulate.py).
+
+    Arguments:
+        model: the `ArmModel`.
+        theta: (6,) coordinates.
+        theta_dot: (6,) rates.
+        u: (2,) joint torques, N m.
+
+    Returns:
+        theta_ddot, (6,).
+    """
     M = _mass_matrix_autodiff(model, theta)
     h = _nonlinear_forces_autodiff(model, theta, theta_dot)
     return _accelerations_from(M, h, model, theta, u, solve=jnp.linalg.solve)
