@@ -29,7 +29,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-
 from ..control import FastGain, fast_gain
 from ..design import (
     KKT_TOLERANCE,
@@ -47,7 +46,6 @@ from ..design import (
     paper_ltr_problem,
     stabilising_start,
 )
-from ..design.constraints import DEFECTIVE_CONDITION
 from ..design.solvers import verdict
 from ..design.solvers import Objective, barrier_newton_run, is_feasible, phi_model, sum_models
 from ..linalg import spectral_abscissa
@@ -340,12 +338,11 @@ def multi_model_design(
     singles = [certify(p, G, margin=float(margin), tol=tol) for p in problems]
     costs = np.array([d.cost for d in singles])
     alphas = np.array([d.spectral_abscissa for d in singles])
-    weights = np.ones(len(problems))
     if aggregate == "sum":
-        objective = float(np.sum(costs))
-    else:
-        objective = float(T * np.log(np.sum(np.exp((costs - costs.max()) / T))) + costs.max())
-        weights = np.exp((costs - costs.max()) / T) / np.sum(np.exp((costs - costs.max()) / T))
+        objective, weights = float(np.sum(costs)), np.ones(len(problems))
+    else:  # T log sum exp(J_i / T) and its gradient's weights softmax(J / T), shifted by max J
+        e = np.exp((costs - costs.max()) / T)
+        objective, weights = float(T * np.log(np.sum(e)) + costs.max()), e / np.sum(e)
     feasible = bool(np.all(alphas < -margin * (1 - 1e-9))) and bool(np.all(np.isfinite(costs)))
     trustworthy = all(d.result != RESULTS.untrustworthy_cost for d in singles)
     kkt = dict(kkt=np.inf, stationarity=np.inf, complementarity=np.inf, multipliers={}, active=[])
@@ -353,8 +350,8 @@ def multi_model_design(
         grad, active = np.zeros(G.size), []
         for i, (p, w) in enumerate(zip(problems, weights)):
             grad += w * np.asarray(jax.grad(lambda G, p=p: ltr_cost(p, G, check=False))(G)).ravel()
-            for name, fn, value in SpectralConstraints(float(margin)).near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
-                active.append((f"{name}[{i}]", np.asarray(jax.grad(fn)(G)).ravel(), value))
+            active += [(f"{name}[{i}]", gc, value)
+                       for name, gc, value in SpectralConstraints(float(margin)).active_gradients(p, G)]
         kkt = kkt_from_gradients(np.asarray(G).ravel(), grad, objective, active)
     converged, result = verdict(feasible, trustworthy, kkt["kkt"], tol)
     fine = np.linspace(-np.pi, np.pi, 361) if check_grid_q2 is None else np.asarray(check_grid_q2, dtype=float)

@@ -438,6 +438,22 @@ class SpectralConstraints(eqx.Module):
             raise ValueError("constraints must include a StabilityMargin (a design needs a stable loop)")
         return cls(float(margin), None if bound is None else float(bound))
 
+    @classmethod
+    def from_options(cls, constraints, margin: float, max_pole_magnitude, default_margin: float) -> tuple:
+        """(margin, max_pole_magnitude) of an entry point that takes either ``constraints=`` (objects,
+        `from_objects`) or the keywords ``margin=`` / ``max_pole_magnitude=`` (``default_margin`` is its
+        default margin, so that giving both is recognised).
+
+        Raises:
+            ValueError: both given, or bad constraint objects.
+        """
+        if constraints is None:
+            return margin, max_pole_magnitude
+        if margin != default_margin or max_pole_magnitude is not None:
+            raise ValueError("give constraints= or margin= / max_pole_magnitude=, not both")
+        spectral = cls.from_objects(constraints)
+        return spectral.margin, spectral.max_pole_magnitude
+
     def is_feasible(self, lam, rtol: float = 0.0, *, margin: bool = True):
         """The feasibility test: alpha < -margin and max |lambda| < bound; with ``rtol`` > 0 the tolerant
         form alpha <= -margin (1 - rtol), max |lambda| <= bound (1 + rtol). ``margin=False`` tests the bound
@@ -477,6 +493,18 @@ class SpectralConstraints(eqx.Module):
         if self.max_pole_magnitude is not None:
             extra = extra + (PoleBound(self.max_pole_magnitude).barrier_term,)
         return extra
+
+    def active_gradients(self, problem, G, rel_tol: float = 1e-2,
+                         defective_condition: float = DEFECTIVE_CONDITION) -> list:
+        """The constraints of `near_active` with their gradients in G: the ``active`` list of
+        `jflex.design.kkt_from_gradients`, for every certificate (`kkt_residual`, `h2_design`, the
+        multi-model design).
+
+        Returns:
+            A list of (name, grad c_i in G (flat numpy array), c_i).
+        """
+        return [(name, np.asarray(jax.grad(fn)(jnp.asarray(G))).ravel(), value)
+                for name, fn, value in self.near_active(problem, G, rel_tol, defective_condition)]
 
     def near_active(self, problem: LTRProblem, G, rel_tol: float, defective_condition: float = DEFECTIVE_CONDITION):
         """The smooth constraints that are nearly active at G: a list of (name, fn(G), value).

@@ -45,7 +45,7 @@ from jaxtyping import Array, Float
 from ..linalg import kron_factor, kron_solve, solve_lyapunov
 from ..validation import check_option
 from ._barrier_newton import BarrierNewton, barrier_newton_host
-from ._constraints import DEFECTIVE_CONDITION, SpectralConstraints
+from ._constraints import SpectralConstraints
 from ._ltr import LTRProblem, closed_loop
 from ._ltr_derivatives import derivatives, eigen_factor
 from ._optimise import kkt_from_gradients
@@ -541,11 +541,7 @@ def h2_design(
     """
     t0 = time.perf_counter()
     problems = _check_plants(plant, order, structure)
-    if constraints is not None:
-        if margin != 1e-3 or max_pole_magnitude is not None:
-            raise ValueError("give constraints= or margin= / max_pole_magnitude=, not both")
-        spectral = SpectralConstraints.from_objects(constraints)
-        margin, max_pole_magnitude = spectral.margin, spectral.max_pole_magnitude
+    margin, max_pole_magnitude = SpectralConstraints.from_options(constraints, margin, max_pole_magnitude, 1e-3)
     margin = check_option("margin", margin, lower=0.0, strict_lower=True)
     starts = check_option("starts", starts, lower=1, integer=True)
     tol = check_option("tol", tol, lower=0.0, strict_lower=True)
@@ -692,12 +688,12 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
     J, J_sign, grad = (np.asarray(x) for x in _evaluate(problems, theta))
     J, J_sign = float(J), float(J_sign)
     active = []
-    alpha = _abscissa(problems, theta)
+    poles = [_poles(p, theta) for p in problems]
+    alpha = max(float(np.max(ev.real)) for ev in poles)
     for p in problems:
-        G = _gain(p, theta)
-        for name, fn, value in constraints.near_active(p, G, 1e-2, DEFECTIVE_CONDITION):
-            gc = np.asarray(p.basis.T @ jax.grad(fn)(G).ravel())
-            active.append((f"{name}" if len(problems) == 1 else f"{name}[{len(active)}]", gc, value))
+        for name, gc, value in constraints.active_gradients(p, _gain(p, theta)):
+            active.append((f"{name}" if len(problems) == 1 else f"{name}[{len(active)}]",
+                           np.asarray(p.basis).T @ gc, value))
     if J <= zero and abs(J_sign) <= zero:
         # J >= 0 everywhere: a stabilising point with J = 0 (to rounding) is a global minimum (the relative KKT
         # measure is undefined there; it is reported as 0).
@@ -712,7 +708,7 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
     G = _gain(first, theta)
     K = -G
     controller = tuple(np.asarray(x) for x in first.structure.split(K, xp=np)) if first.structure is not None else ()
-    poles = np.concatenate([_poles(p, theta) for p in problems])
+    poles = np.concatenate(poles)
     return Design(cost=J, h2_norm=float(np.sqrt(J)), controller=controller, theta=np.asarray(theta), G=G,
                   kkt=kkt["kkt"], stationarity=kkt["stationarity"], complementarity=kkt["complementarity"],
                   multipliers=kkt["multipliers"], active=tuple(kkt.get("active", ())), converged=bool(converged),

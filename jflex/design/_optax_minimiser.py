@@ -62,6 +62,15 @@ def _has_learning_rate(opt_state) -> bool:
     return isinstance(getattr(opt_state, "hyperparams", None), dict) and "learning_rate" in opt_state.hyperparams
 
 
+def set_learning_rate(opt_state, learning_rate: float | None):
+    """``opt_state`` with its learning rate set, for a transformation made by `optax.inject_hyperparams` (the
+    state holds it); unchanged for None or a transformation without one. Used by `OptaxMinimiser` and
+    `jflex.design.OptaxSolver`."""
+    if learning_rate is not None and _has_learning_rate(opt_state):
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(learning_rate, dtype=jnp.float64)
+    return opt_state
+
+
 class _MinimiserState(eqx.Module):
     x: Any
     value: Any
@@ -127,10 +136,10 @@ class OptaxMinimiser(AbstractDesignSolver):
     def _init_transform(self, x, shrinks: int = 0):
         # strong types throughout: a weakly typed initial state would compile the step twice
         opt_state = jax.tree.map(lambda a: jnp.array(a, dtype=jnp.asarray(a).dtype), self.transform.init(x))
-        if _has_learning_rate(opt_state):
-            lr = opt_state.hyperparams["learning_rate"] if self.learning_rate is None else self.learning_rate
-            opt_state.hyperparams["learning_rate"] = jnp.asarray(float(lr) * 0.25**shrinks)
-        return opt_state
+        if not _has_learning_rate(opt_state):
+            return opt_state
+        lr = opt_state.hyperparams["learning_rate"] if self.learning_rate is None else self.learning_rate
+        return set_learning_rate(opt_state, float(lr) * 0.25**shrinks)
 
     def init(self, objective, x0):
         (value, aux), grad = _value_and_grad(objective, x0)

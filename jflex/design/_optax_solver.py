@@ -20,6 +20,7 @@ import optax
 from ._barrier_newton import Objective, barrier_objective
 from ._constraints import SpectralConstraints
 from ._iterate import AbstractDesignSolver, SolverOutcome
+from ._optax_minimiser import set_learning_rate
 from ._ltr import ltr_cost
 
 #: The presets of `OptaxSolver` (``method=`` of `jflex.design_compensator`).
@@ -39,9 +40,7 @@ def _phi(obj, scale, mu, formulation, margin, max_pole_magnitude):
 
 @eqx.filter_jit
 def _optax_init(transform, obj, x, scale, mu, formulation, margin, max_pole_magnitude, learning_rate):
-    state = transform.init(x)
-    if isinstance(getattr(state, "hyperparams", None), dict) and learning_rate is not None:
-        state.hyperparams["learning_rate"] = jnp.asarray(learning_rate, dtype=x.dtype)
+    state = set_learning_rate(transform.init(x), learning_rate)
     return state, _phi(obj, scale, mu, formulation, margin, max_pole_magnitude)(x)
 
 

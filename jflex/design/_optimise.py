@@ -36,7 +36,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from ..validation import check_option
-from ._constraints import DEFECTIVE_CONDITION, SpectralConstraints
+from ._constraints import SpectralConstraints
 from ._ltr import (
     LTRProblem,
     _check_gain,
@@ -91,11 +91,6 @@ KKT_TOLERANCE = 1e-6
 # --------------------------------------------------------------------------- KKT measure
 
 
-def _active_constraints(problem, G, margin, max_pole_magnitude, rel_tol):
-    """`SpectralConstraints.near_active`: (name, fn, value) of the constraints nearly active at G."""
-    return SpectralConstraints(margin, max_pole_magnitude).near_active(problem, G, rel_tol, DEFECTIVE_CONDITION)
-
-
 def kkt_residual(
     problem: LTRProblem,
     G: Float[ArrayLike, "p q"],
@@ -134,8 +129,8 @@ def kkt_residual(
     """
     G = _check_gain(problem, G)
     J, g = jax.value_and_grad(lambda G: ltr_cost(problem, G, shift=shift, check=False))(G)
-    fns = _active_constraints(problem, G, margin, max_pole_magnitude, active_tol) if shift == 0.0 else []
-    active = [(name, np.asarray(jax.grad(fn)(G)).ravel(), value) for name, fn, value in fns]
+    active = (SpectralConstraints(margin, max_pole_magnitude).active_gradients(problem, G, active_tol)
+              if shift == 0.0 else [])
     return kkt_from_gradients(np.asarray(G).ravel(), np.asarray(g).ravel(), float(J), active)
 
 
@@ -212,7 +207,7 @@ def _finalise(problem, G, *, method, formulation, margin, max_pole_magnitude, it
         converged=bool(converged), result=result, iterations=int(iterations), wall_time_s=time.perf_counter() - t0,
         spectral_abscissa=alpha, max_pole=rad, margin=float(margin), max_pole_magnitude=max_pole_magnitude,
         cost_check=check, method=method, formulation=formulation, rho=float(problem.rho), history=history,
-        stats=dict(iterations=int(iterations), runs=int(runs), tol=float(tol), active=list(kkt["active"])),
+        stats=dict(iterations=int(iterations), runs=int(runs), tol=float(tol)),
         events=tuple(events), structure=problem.structure,
     )
 
@@ -515,11 +510,7 @@ def design_compensator(
         hint = (" (an H2Problem or a Plant: use jflex.h2_design)" if type(problem).__name__ in ("H2Problem", "Plant")
                 else " (build one with jflex.ltr_problem(A, B, C, K, obs_indices, rho))")
         raise ValueError(f"design_compensator needs an LTRProblem, got {type(problem).__name__}{hint}")
-    if constraints is not None:
-        if margin != 0.01 or max_pole_magnitude is not None:
-            raise ValueError("give constraints= or margin= / max_pole_magnitude=, not both")
-        spectral = SpectralConstraints.from_objects(constraints)
-        margin, max_pole_magnitude = spectral.margin, spectral.max_pole_magnitude
+    margin, max_pole_magnitude = SpectralConstraints.from_options(constraints, margin, max_pole_magnitude, 0.01)
     margin = check_option("margin", margin, lower=0.0)
     tol = check_option("tol", tol, lower=0.0, strict_lower=True)
     if max_pole_magnitude is not None:

@@ -135,8 +135,8 @@ class Design(eqx.Module):
                 items[f.name] = v[i]
             elif f.name == "controller":
                 items[f.name] = tuple(np.asarray(x)[i] for x in v)
-            elif f.name == "result":
-                items[f.name] = _result_item(int(np.asarray(v._value)[i]))
+            elif f.name == "result":  # the batched item's value at i (stack_designs batches the value)
+                items[f.name] = eqx.tree_at(lambda r: r._value, v, jnp.asarray(v._value)[i])
             elif f.name == "grid":
                 items[f.name] = {k: np.asarray(x)[i] for k, x in v.items()}
             elif f.name in _ARRAYS:
@@ -201,14 +201,6 @@ _PER_ELEMENT = ("multipliers", "active", "cost_check", "history", "events", "sta
 #: The fields of a batched `Design` that are arrays with a leading batch axis.
 _ARRAYS = ("cost", "h2_norm", "G", "kkt", "stationarity", "complementarity", "converged", "iterations",
            "wall_time_s", "spectral_abscissa", "max_pole")
-
-
-def _result_item(index: int) -> RESULTS:
-    for name in RESULTS._name_to_item:
-        item = getattr(RESULTS, name)
-        if int(np.asarray(item._value)) == index:
-            return item
-    raise ValueError(f"no RESULTS item {index}")
 
 
 def stack_designs(designs, *, grid: dict | None = None) -> Design:

@@ -479,22 +479,19 @@ def tune(
     delta0 = jnp.zeros_like(controller0.fast.gain)
     out = iterative_solve(solver, problem, delta0)
     rec = out.history
-    delta, it, shrinks = out.G, out.iterations, rec["shrinks"]
+    delta, it, shrinks, g = out.G, out.iterations, rec["shrinks"], rec["best_grad_norm"]
     converged = out.result == "successful"
     message = ""
     if out.result == "nonfinite":
         message = f"iteration {it}: non-finite cost or gradient; stopped at the best iterate"
-    if shrinks:
+    if shrinks and not message:
         message = f"Adam step shrunk {shrinks}x by 4 after non-finite costs; "
     if converged:
-        message += (f"converged: |dF/d delta| = {rec['best_grad_norm']:.2e} <= gtol = {solver.gtol:g} after {it} "
-                    "iterations")
-    elif out.result != "nonfinite" or shrinks:
-        message += (f"iteration budget ({solver.max_iterations}) spent, |dF/d delta| = {rec['best_grad_norm']:.2e} > "
+        message += f"converged: |dF/d delta| = {g:.2e} <= gtol = {solver.gtol:g} after {it} iterations"
+    elif not message or shrinks:
+        message += (f"iteration budget ({solver.max_iterations}) spent, |dF/d delta| = {g:.2e} > "
                     f"gtol = {solver.gtol:g} at the best iterate")
-    history, evaluations = rec["values"], rec["evaluations"]
     cost_before, stab_before = rec["aux_start"]
-    best = (rec["best_value"], delta, rec["best_grad_norm"])
     controller = problem.controller(delta)
     (_, (cost_after, stab_after)), _ = objective_value_and_grad(problem, delta)
     held_before, _, _ = evaluate_scenarios(params, controller0, held_out, settings, stability=False)
@@ -509,11 +506,11 @@ def tune(
         converged=bool(converged),
         message=message,
         iterations=it,
-        objective_history=jnp.asarray(history),
-        grad_norm=best[2],
+        objective_history=jnp.asarray(rec["values"]),
+        grad_norm=g,
         delta=delta,
         stability_before=stab_before,
         stability_after=stab_after,
         stable=jnp.all(stab_after <= -settings.stability_margin),
-        evaluations=evaluations,
+        evaluations=rec["evaluations"],
     )
