@@ -210,7 +210,7 @@ def test_ltr_problem_through_the_general_path_takes_the_same_iterates(paper_prob
     for n, G_tol in ((50, 1e-12), (200, 1e-6), (1500, None)):
         a = jflex.design_compensator(paper_problem, None, start, max_iterations=n, **kw)
         b = jflex.h2_design(general, margin=0.01, max_pole_magnitude=1000.0, K0=-np.asarray(start), starts=1,
-                            solver=BarrierNewton(mu0=1e-4, max_iterations=n))
+                            solver=BarrierNewton(mu0=1e-4, max_iterations=n), polish=None)
         dG = np.linalg.norm(np.asarray(a.G) - np.asarray(b.G)) / np.linalg.norm(np.asarray(a.G))
         assert a.iterations == b.iterations, (n, a.iterations, b.iterations)
         if G_tol is not None:
@@ -390,3 +390,69 @@ def test_infinite_h2_norm_is_never_certified_finite():
     assert problem.n_parameters == 0
     K = -np.asarray(problem.gain(jnp.zeros(0)))
     np.testing.assert_allclose(K, [[-1e8]], rtol=1e-15)
+
+
+# --------------------------------------------------------------------------- units and unattained infima
+
+
+def _in_units(plant, s_w=1.0, s_z=1.0):
+    """The plant with w in units s_w times smaller (B1, D11, D21 times s_w) and z likewise (C1, D11, D12)."""
+    f = np.asarray
+    return jflex.Plant(A=plant.A, B1=f(plant.B1) * s_w, B2=plant.B2, C1=f(plant.C1) * s_z, C2=plant.C2,
+                       D11=f(plant.D11) * s_w * s_z, D12=f(plant.D12) * s_z, D21=f(plant.D21) * s_w)
+
+
+@pytest.mark.parametrize("s_w, s_z", [(1e-8, 1.0), (1.0, 1e8), (1e-100, 1.0), (1.0, 1e80)])
+def test_units_of_w_and_z_do_not_change_the_design(he1, he1_static, s_w, s_z):
+    """Scaling the units of w by s_w and of z by s_z multiplies J by (s_w s_z)^2 and leaves the optimal controller
+    unchanged (J = trace(M^T M L) with N N^T and M^T M scaled by s_w^2 and s_z^2). The design in the new units is
+    certified, its H2 norm is s_w s_z times HE1's 0.09536 to 1e-12 relative (the power-of-two normalisation is
+    exact; the measured error is rounding, 1e-15), and its gain is HE1's to 1e-9 relative (measured 3e-10: both
+    runs stop at KKT points within 3e-11 of each other). Before the normalisation 1e-8 never left its start and
+    1e-100 was certified at the unmoved start, 1.5 % above the optimum."""
+    d = jflex.h2_design(_in_units(he1, s_w, s_z), 0, margin=MARGIN)
+    assert d.converged and d.result == RESULTS.successful, d.message
+    np.testing.assert_allclose(d.h2_norm / (s_w * s_z), he1_static.h2_norm, rtol=1e-12)
+    assert np.max(np.abs(d.G - he1_static.G)) <= 1e-9 * np.max(np.abs(he1_static.G))
+
+
+def test_units_outside_float64_are_refused(he1):
+    """J = 0.0954^2 (s_w s_z)^2: with s_w = 1e-170 it is 1e-343, below float64's smallest normal number; with
+    s_z = 1e160, 1e318, above its largest. Either is a clear error naming the units to change, not a design
+    (before: 'J = 0 to rounding, a global minimum' at an arbitrary start, and 'no stabilising controller')."""
+    for s_w, s_z in [(1e-170, 1.0), (1.0, 1e160)]:
+        with pytest.raises(ValueError, match="outside float64's range: rescale"):
+            jflex.h2_design(_in_units(he1, s_w, s_z), 0)
+    with pytest.raises(ValueError, match="below float64's normal range"):
+        jflex.h2_design(_in_units(he1, 1e-310, 1.0), 0)
+
+
+def test_unattained_infimum_is_not_certified():
+    """dx/dt = -x + u + w, z = x, y = x, u = k y (D12 = 0: free control): J(k) = 1 / (2 (1 - k)) for k < 1 falls to
+    the infimum 0 as k -> -inf, attained by no controller. The design must say so (RESULTS.unbounded), not
+    certify 'J = 0 to rounding, a global minimum' at k = -1e42 as it did. With every pole within 100 (a
+    PoleBound) the minimiser exists: k = -99, J = 1/200, to 1e-8 relative (the barrier's end point; measured
+    2e-10)."""
+    plant = jflex.Plant(A=[[-1.0]], B1=[[1.0]], B2=[[1.0]], C1=[[1.0]], C2=[[1.0]], D12=[[0.0]])
+    d = jflex.h2_design(plant, 0, starts=1)
+    assert not d.converged and d.result == RESULTS.unbounded, d.message
+    assert "grow without bound" in d.message and "global minimum" not in d.message
+    bounded = jflex.h2_design(plant, 0, starts=1, constraints=(jflex.StabilityMargin(1e-3), jflex.PoleBound(100.0)))
+    assert bounded.converged, bounded.message
+    np.testing.assert_allclose(bounded.cost, 1 / 200, rtol=1e-8)
+    np.testing.assert_allclose(bounded.K, [[-99.0]], rtol=1e-8)
+
+
+def test_feedthrough_that_fixes_d_k_is_named():
+    """D11 = 0 with D12 = D21 = 1: a finite H2 norm needs D_K = 0. For the unstable dx/dt = x + u + w a static
+    controller is then u = 0: no stabilising start, and the message says that the feedthrough condition fixed D_K
+    (not only 'no start could be brought inside the margin'). A start K0 = 0.5 is projected onto D_K = 0 with a
+    warning. A first-order controller (D_K = 0, C_K, B_K, A_K free) stabilises it, with D_K exactly 0."""
+    plant = jflex.Plant(A=[[1.0]], B1=[[1.0]], B2=[[1.0]], C1=[[1.0]], C2=[[1.0]], D12=[[1.0]], D21=[[1.0]])
+    d = jflex.h2_design(plant, 0, starts=1)
+    assert d.result == RESULTS.no_stabilising_start and "fixes 1 free entry of D_K" in d.message, d.message
+    with pytest.warns(UserWarning, match="K0 is not an admissible gain"):
+        jflex.h2_design(plant, 1, starts=1, K0=np.array([[0.5, 0.0], [0.0, -1.0]]))
+    d1 = jflex.h2_design(plant, 1, starts=1)
+    assert d1.result != RESULTS.no_stabilising_start and d1.spectral_abscissa <= -1e-3, d1.message
+    assert d1.controller[3][0, 0] == 0.0

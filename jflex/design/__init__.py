@@ -60,6 +60,7 @@ from ._optimise import kkt_from_gradients as kkt_from_gradients
 from ._plant import Plant as Plant
 from ._plant import plant_from_arrays as plant_from_arrays
 from ._h2 import h2_starts as h2_starts
+from ._h2 import normalise_units as normalise_units
 from ._solution import result_name as result_name
 from . import constraints as constraints
 from . import derivatives as derivatives

@@ -32,8 +32,10 @@ The solvers run on theta.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
+import warnings
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -475,6 +477,76 @@ def _stabilise_theta(problems, theta, target, *, max_stages=60, inner=25):
 # --------------------------------------------------------------------------- result and design
 
 
+#: The polishing run of `h2_design` from an end point that misses the KKT test (the same interior point at the
+#: smallest barrier weights, stages ended at a relative stationarity of 1e-13).
+H2_POLISH = BarrierNewton(mu0=1e-10, inner_tol=1e-13)
+#: A polished point is kept if its J is at most this much (relative) above the end point's, or the two Lyapunov
+#: solvers' disagreement on J there if larger: J's rounding.
+H2_POLISH_NOISE = 100 * float(np.finfo(float).eps)
+
+#: An end point whose loop gain ||B~ G C~||_2 is more than this many times max(||A~||_2, the start's loop gain)
+#: has gains growing without bound: J falls toward an infimum that no bounded controller attains (e.g. D12 = 0,
+#: free control), reported as ``RESULTS.unbounded`` (`h2_design`).
+UNBOUNDED_GAIN_GROWTH = 1e8
+
+#: The largest |log2| of the factor by which J in the user's units differs from J of the normalised problem
+#: (`normalise_units`): beyond it the squared norm cannot be represented in float64 (normal range 2^-1022..2^1024).
+_LOG2_J_RANGE = 1000
+
+
+def normalise_units(problems: Sequence[H2Problem]) -> tuple[tuple[H2Problem, ...], float, float]:
+    """The problems in units of w and z in which [B1; D21] and [C1, D12] have largest entry about 1, and the
+    factors back.
+
+    J(G) = trace(M^T M L) scales as s_w^2 s_z^2 when the units of the disturbance w (the columns of B1, D11, D21)
+    are scaled by s_w and those of the performance output z (the rows of C1, D11, D12) by s_z, while the
+    optimal controller does not change. `h2_design` solves the normalised problem, so that no relative
+    measure of its solver or certificate can underflow or overflow; s_w and s_z are powers of two (one
+    for all the plants), so the scaling is exact.
+
+    Arguments:
+        problems: the `H2Problem` of each plant (one controller for all).
+
+    Returns:
+        (normalised problems, the factor c with J = c J_normalised, sqrt(c) = s_w s_z).
+
+    Raises:
+        ValueError: a disturbance or output matrix with entries below float64's normal range, or units in
+            which J itself is outside float64's range (the message says which to rescale).
+    """
+    def power_of_two(name, mats):
+        entries = np.concatenate([np.abs(np.asarray(m, dtype=float)).ravel() for m in mats])
+        if np.any((entries > 0) & (entries < np.finfo(float).tiny)):
+            raise ValueError(f"h2_design: {name} has entries below float64's normal range (|x| < 2.2e-308): "
+                             "rescale it; J cannot be computed in these units")
+        size = float(np.max(entries, initial=0.0))  # the largest entry: no square that could under- or overflow
+        return 0 if size == 0 else int(np.round(np.log2(size)))
+
+    a = power_of_two("the disturbance input [B1; D21] (the units of w)",
+                     [m for p in problems for m in (p.B1_aug, p.D21_aug)])
+    b = power_of_two("the performance output [C1, D12] (the units of z)",
+                     [m for p in problems for m in (p.C1_aug, p.D12_aug)])
+    if abs(2 * (a + b)) > _LOG2_J_RANGE:
+        raise ValueError(f"h2_design: in these units J = ||T_zw||_2^2 is of order 2^{2 * (a + b)} (1e{2 * (a + b) * 0.30103:.0f}), "
+                         "outside float64's range: rescale the disturbance w (B1, D11, D21) or the output z "
+                         "(C1, D11, D12)")
+    sw, sz = 2.0 ** -a, 2.0 ** -b
+    out = tuple(eqx.tree_at(lambda q: (q.B1_aug, q.D21_aug, q.C1_aug, q.D12_aug), p,
+                            (p.B1_aug * sw, p.D21_aug * sw, p.C1_aug * sz, p.D12_aug * sz)) for p in problems)
+    return out, float(2.0 ** (2 * (a + b))), float(2.0 ** (a + b))
+
+
+def _loop_gain(problems, theta) -> float:
+    """max over the plants of ||B~ G C~||_2 (numpy): how far the feedback moves the plant's dynamics."""
+    f = np.asarray
+    return max(float(np.linalg.norm(f(p.B_aug) @ _gain(p, theta) @ f(p.C_aug), 2)) for p in problems)
+
+
+def _gain_reference(problems, theta) -> float:
+    """max(||A~||_2, the loop gain at theta): the scale against which `UNBOUNDED_GAIN_GROWTH` is measured."""
+    return max(max(float(np.linalg.norm(np.asarray(p.A_aug), 2)) for p in problems), _loop_gain(problems, theta))
+
+
 H2_DEFAULT_STARTS = 3
 H2_START_SCALE = 0.1
 #: A J at most this times the J of its start is zero to rounding: J >= 0 for every controller, so such a
@@ -496,6 +568,7 @@ def h2_design(
     tol: float = 1e-6,
     record_iterates: bool = False,
     constraints=None,
+    polish: BarrierNewton | None = H2_POLISH,
 ) -> Design:
     """A fixed-order H2 controller: minimise ||T_zw||_2 subject to the spectral constraints.
 
@@ -524,6 +597,8 @@ def h2_design(
             the time to a value; the points inside a barrier stage are feasible, not minimisers).
         constraints: the constraints as objects, in place of ``margin`` and ``max_pole_magnitude``: a
             `jflex.StabilityMargin` and optionally a `jflex.PoleBound`.
+        polish: the `BarrierNewton` run from a best end point that misses the KKT test (`H2_POLISH`; None: none),
+            kept if J is not higher (to `H2_POLISH_NOISE`) and its KKT residual is lower.
 
     Returns:
         A `jflex.Design` (``h2_norm`` the norm, not its square; for several plants the square root of
@@ -533,14 +608,21 @@ def h2_design(
         (``no_stabilising_start``: no controller of this order with the margin was found), or the end
         point is not a KKT point within ``tol``.
 
+    The design runs in the units of w and z of `normalise_units` (the controller does not depend on them; J,
+    its check and the multipliers are reported in the plant's units), so that the result does not change with
+    the units and no relative measure under- or overflows. An end point whose loop gain grew more than
+    `UNBOUNDED_GAIN_GROWTH` times from its start is not certified (``RESULTS.unbounded``: J falls toward an
+    infimum no bounded controller attains, e.g. D12 = 0).
+
     Not jit-compatible: a host loop over starts and solver chunks (each compiled once per plant shape).
 
     Raises:
-        ValueError: bad plant, order, margin or structure, or an H2 norm infinite for every controller of
-            the structure (D11 + D12 D_K D21 = 0 unsolvable).
+        ValueError: bad plant, order, margin or structure, an H2 norm infinite for every controller of
+            the structure (D11 + D12 D_K D21 = 0 unsolvable), or units of w and z in which J is outside
+            float64's range.
     """
     t0 = time.perf_counter()
-    problems = _check_plants(plant, order, structure)
+    problems, scale, _ = normalise_units(_check_plants(plant, order, structure))
     margin, max_pole_magnitude = SpectralConstraints.from_options(constraints, margin, max_pole_magnitude, 1e-3)
     margin = check_option("margin", margin, lower=0.0, strict_lower=True)
     starts = check_option("starts", starts, lower=1, integer=True)
@@ -558,7 +640,7 @@ def h2_design(
                      note="no free parameter: D11 + D12 D_K D21 = 0 and the structure fix the controller")
         if not stats["runs"][0]["stabilised"] or not _inside_bound(problems, theta, max_pole_magnitude):
             return _not_stabilised(first, 0, t0, margin, max_pole_magnitude, stats)
-        return _finalise_h2(problems, theta, constraints, tol, 0, t0, margin, stats)
+        return _finalise_h2(problems, theta, constraints, tol, 0, t0, margin, stats, scale=scale)
 
     runs, iterations, best = [], 0, None
     trace = [] if record_iterates else None
@@ -566,11 +648,12 @@ def h2_design(
         record = dict(stabilised=bool(ok))
         if ok:
             J0 = _cost(problems, theta)
+            reference = _gain_reference(problems, theta)
             if J0 == 0.0:
                 # N N^T = 0 (the disturbance does not enter the loop): J = 0 for every stabilising
                 # controller, so this start is a global minimum.
                 record.update(cost=0.0, iterations=0)
-                best = (0.0, theta, 0.0)
+                best = (0.0, theta, 0.0, reference)
             else:
                 mu0 = solver.mu0 * J0
                 st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
@@ -578,19 +661,43 @@ def h2_design(
                                           on_chunk=None if trace is None else functools.partial(_record, trace, t0))
                 J = _cost(problems, st.G)
                 feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
-                record.update(cost=J if feasible else float("inf"), iterations=int(st.iterations))
+                growth = _loop_gain(problems, st.G) / reference
+                record.update(cost=J * scale if feasible else float("inf"), iterations=int(st.iterations),
+                              loop_gain_growth=growth)
                 iterations += int(st.iterations)
                 if feasible and np.isfinite(J) and (best is None or J < best[0]):
-                    best = (J, st.G, H2_ZERO * J0)
+                    best = (J, st.G, H2_ZERO * J0, reference)
         runs.append(record)
-        if best is not None and best[0] <= best[2]:
-            break  # zero to rounding: a global minimum, no further start can do better
+        if best is not None and best[0] <= best[2] and _loop_gain(problems, best[1]) <= (
+                UNBOUNDED_GAIN_GROWTH * best[3]):
+            break  # zero to rounding with bounded gains: a global minimum, no further start can do better
     stats = dict(runs=runs, starts=len(runs), tol=float(tol))
     if trace is not None:
         stats["iterates"] = trace
     if best is None:
         return _not_stabilised(first, iterations, t0, margin, max_pole_magnitude, stats)
-    return _finalise_h2(problems, best[1], constraints, tol, iterations, t0, margin, stats, zero=best[2])
+    design = _finalise_h2(problems, best[1], constraints, tol, iterations, t0, margin, stats, zero=best[2],
+                          reference=best[3], scale=scale)
+    if design.result != RESULTS.not_stationary or polish is None:
+        return design
+    # The end point misses the KKT test: a run of ``polish`` from it (the same interior point at the smallest
+    # barrier weights), kept if J is not higher than its rounding allows and the residual is lower.
+    J = best[0]
+    st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, best[1]), best[1],
+                             jnp.asarray(polish.mu0 * J), tuple((k, v) for k, v in polish.options().items()))
+    J_polished = _cost(problems, st.G)
+    feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
+    stats = dict(stats, polish=dict(iterations=int(st.iterations), cost_before=J * scale,
+                                    cost_after=J_polished * scale, kkt_before=design.kkt))
+    # J's rounding: H2_POLISH_NOISE relative, or the disagreement of the two Lyapunov solvers where larger
+    rounding = max(H2_POLISH_NOISE * J, abs(design.cost_check["cost"] - design.cost_check["cost_sign"]) / scale)
+    if not (feasible and J_polished <= J + rounding):
+        return dataclasses.replace(design, stats=dict(design.stats, polish=dict(stats["polish"], kept=False)))
+    polished = _finalise_h2(problems, st.G, constraints, tol, iterations + int(st.iterations), t0, margin,
+                            dict(stats, polish=dict(stats["polish"], kept=True)), zero=best[2], reference=best[3],
+                            scale=scale)
+    return polished if polished.kkt < design.kkt else dataclasses.replace(
+        design, stats=dict(design.stats, polish=dict(stats["polish"], kept=False)))
 
 
 def _record(trace, t0, began, thetas, ran):
@@ -604,6 +711,13 @@ def _record(trace, t0, began, thetas, ran):
 
 def _not_stabilised(first, iterations, t0, margin, max_pole_magnitude, stats):
     nan, inf = float("nan"), float("inf")
+    if first.structure is not None:
+        fixed = int(np.sum(np.asarray(first.structure.free))) - first.n_parameters
+        if fixed > 0:
+            stats = dict(stats, note=(
+                f"D11 + D12 D_K D21 = 0 (a finite H2 norm) fixes {fixed} free entr{'y' if fixed == 1 else 'ies'} "
+                "of D_K (D_K = 0 where D12 has full column rank and D21 full row rank): no controller of order "
+                f"{first.structure.order} with that D_K was brought inside the margin"))
     return Design(cost=inf, h2_norm=inf, controller=(), theta=None, G=None, kkt=inf, stationarity=nan,
                   complementarity=nan, multipliers={}, active=(), converged=False,
                   result=RESULTS.no_stabilising_start, iterations=int(iterations), wall_time_s=time.perf_counter() - t0,
@@ -623,7 +737,13 @@ def _starts(problems, K0, starts, seed, margin, max_pole_magnitude):
             raise ValueError(f"K0 must have shape {first.n_gains}, got {K0.shape}")
         if not np.all(np.isfinite(K0)):
             raise ValueError("K0 must be finite (it has NaN or infinite entries)")
-        candidates.append(np.asarray(first.parameters(-K0)))
+        theta0 = np.asarray(first.parameters(-K0))
+        moved = float(np.max(np.abs(_gain(first, theta0) + K0)))
+        if moved > 1e-12 * max(1.0, float(np.max(np.abs(K0)))):
+            warnings.warn(f"h2_design: K0 is not an admissible gain (the structure's fixed entries, or D11 + D12 D_K "
+                          f"D21 = 0 for a finite H2 norm): starting from its projection, which moves an entry by "
+                          f"{moved:.3g}", UserWarning, stacklevel=4)
+        candidates.append(theta0)
     while len(candidates) < starts:
         candidates.append(H2_START_SCALE * rng.normal(size=first.n_parameters))
     for theta in candidates:
@@ -680,9 +800,13 @@ def _inside_bound(problems, theta, bound):
                for p in problems)
 
 
-def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stats, zero=0.0):
-    """The `Design` at theta: independent cost check and the KKT certificate in theta; a J (by both
-    Lyapunov solvers) at most ``zero`` is a global minimum (`H2_ZERO`)."""
+def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stats, zero=0.0, reference=None,
+                 scale=1.0):
+    """The `Design` at theta: independent cost check and the KKT certificate in theta (of the problems in
+    normalised units, `normalise_units`; J, its check and the multipliers reported times ``scale``, in the
+    user's units). A J (by both Lyapunov solvers) at most ``zero`` is a global minimum (`H2_ZERO`), if the
+    gains are bounded: a loop gain more than `UNBOUNDED_GAIN_GROWTH` times ``reference`` is an unattained
+    infimum (``RESULTS.unbounded``)."""
     first = problems[0]
     theta = jnp.asarray(theta)
     J, J_sign, grad = (np.asarray(x) for x in _evaluate(problems, theta))
@@ -694,25 +818,37 @@ def _finalise_h2(problems, theta, constraints, tol, iterations, t0, margin, stat
         for name, gc, value in constraints.active_gradients(p, _gain(p, theta)):
             active.append((f"{name}" if len(problems) == 1 else f"{name}[{len(active)}]",
                            np.asarray(p.basis).T @ gc, value))
-    if J <= zero and abs(J_sign) <= zero:
-        # J >= 0 everywhere: a stabilising point with J = 0 (to rounding) is a global minimum (the relative KKT
-        # measure is undefined there; it is reported as 0).
-        kkt = dict(kkt=0.0, stationarity=0.0, complementarity=0.0, multipliers={})
-        stats = dict(stats, note=ZERO_NOTE)
-        trustworthy = True
+    growth = 1.0 if reference is None or reference == 0 else _loop_gain(problems, theta) / reference
+    stats = dict(stats, units_scale=scale, loop_gain_growth=growth)
+    if growth > UNBOUNDED_GAIN_GROWTH:
+        # J fell while the gains grew without bound: no bounded controller attains the infimum, so neither the
+        # zero test nor the KKT residual (near-stationary along the escaping ray) certifies anything.
+        kkt = kkt_from_gradients(np.asarray(theta), grad, J, active) if J > 0 else dict(
+            kkt=float("nan"), stationarity=float("nan"), complementarity=float("nan"), multipliers={})
+        converged, result = False, RESULTS.unbounded
     else:
-        kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
-        trustworthy = cost_confirmed(J, J_sign)
-    # the end point is feasible: every start is stabilised and every accepted step keeps the constraints
-    converged, result = verdict(True, trustworthy, kkt["kkt"], tol)
+        if J <= zero and abs(J_sign) <= zero:
+            # J >= 0 everywhere: a stabilising point with J = 0 (to rounding) is a global minimum (the relative
+            # KKT measure is undefined there; it is reported as 0).
+            kkt = dict(kkt=0.0, stationarity=0.0, complementarity=0.0, multipliers={})
+            stats = dict(stats, note=ZERO_NOTE)
+            trustworthy = True
+        else:
+            kkt = kkt_from_gradients(np.asarray(theta), grad, J, active)
+            trustworthy = cost_confirmed(J, J_sign)
+        # the end point is feasible: every start is stabilised and every accepted step keeps the constraints
+        converged, result = verdict(True, trustworthy, kkt["kkt"], tol)
     G = _gain(first, theta)
     K = -G
     controller = tuple(np.asarray(x) for x in first.structure.split(K, xp=np)) if first.structure is not None else ()
     poles = np.concatenate(poles)
-    return Design(cost=J, h2_norm=float(np.sqrt(J)), controller=controller, theta=np.asarray(theta), G=G,
-                  kkt=kkt["kkt"], stationarity=kkt["stationarity"], complementarity=kkt["complementarity"],
-                  multipliers=kkt["multipliers"], active=tuple(kkt.get("active", ())), converged=bool(converged),
-                  result=result, iterations=int(iterations), wall_time_s=time.perf_counter() - t0,
-                  spectral_abscissa=alpha, max_pole=float(np.max(np.abs(poles))), margin=float(margin),
-                  max_pole_magnitude=constraints.max_pole_magnitude, cost_check=dict(cost=J, cost_sign=J_sign),
-                  method="barrier-newton", stats=stats, structure=first.structure)
+    multipliers = {k: v * scale for k, v in kkt["multipliers"].items()}
+    return Design(cost=J * scale, h2_norm=float(np.sqrt(J) * np.sqrt(scale)), controller=controller,
+                  theta=np.asarray(theta), G=G, kkt=kkt["kkt"], stationarity=kkt["stationarity"],
+                  complementarity=kkt["complementarity"], multipliers=multipliers,
+                  active=tuple(kkt.get("active", ())), converged=bool(converged), result=result,
+                  iterations=int(iterations), wall_time_s=time.perf_counter() - t0, spectral_abscissa=alpha,
+                  max_pole=float(np.max(np.abs(poles))), margin=float(margin),
+                  max_pole_magnitude=constraints.max_pole_magnitude,
+                  cost_check=dict(cost=J * scale, cost_sign=J_sign * scale), method="barrier-newton", stats=stats,
+                  structure=first.structure)

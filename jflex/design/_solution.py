@@ -26,6 +26,8 @@ class RESULTS(eqx.Enumeration):
     infeasible = "infeasible: the end point violates the spectral constraints"
     untrustworthy_cost = "cost not trustworthy: the independent Lyapunov solves of J disagree"
     no_stabilising_start = "no stabilising controller found: no start could be brought inside the margin"
+    unbounded = ("no minimiser: J falls while the gains grow without bound (the infimum is not attained by a "
+                 "bounded controller; a PoleBound keeps the design bounded)")
 
 
 #: Why one solver run stopped (``stats["runs"][i]["result"]``, `jflex.design.iterative_solve`).
@@ -259,7 +261,10 @@ def _status_text(d: Design) -> list[str]:
     s = d.stats
     parts = []
     if d.result == RESULTS.no_stabilising_start:
-        return [RESULTS[d.result]]
+        return [RESULTS[d.result]] + ([s["note"]] if s.get("note") else [])
+    if d.result == RESULTS.unbounded:
+        return [f"{RESULTS[d.result]}: loop gain {s['loop_gain_growth']:.2e} times the start's, J {d.cost:.8g}, "
+                f"max |pole| {d.max_pole:.4g}"]
     if d.converged and s.get("note") == ZERO_NOTE:
         return [f"converged: {ZERO_NOTE}; H2 norm {d.h2_norm:.3g}"]
     if d.result == RESULTS.infeasible:
@@ -274,6 +279,9 @@ def _status_text(d: Design) -> list[str]:
     parts.append(f"{word}: relative KKT residual {d.kkt:.2e} (tol {s.get('tol', 1e-6):.0e}), "
                  f"active {', '.join(d.active) or 'none'}; J {d.cost:.8g}, spectral abscissa "
                  f"{d.spectral_abscissa:.4g} (margin {d.margin:g})")
+    if not d.converged and s.get("loop_gain_growth", 1.0) > 1e4:
+        parts.append(f"the loop gain grew {s['loop_gain_growth']:.1e} times from the start: J may have no minimiser "
+                     "(the gains growing without bound)")
     return parts
 
 

@@ -16,13 +16,16 @@ def trust_region_step_eigh(g, eigh, radius):
     """`trust_region_step` from ``eigh`` = (e, V), the eigendecomposition of the symmetric H."""
     e, V = eigh
     gp = V.T @ g
+    # Every offset is relative to the size of H (equivariant when g and H are scaled together, as they are when
+    # the cost's units change): an absolute one left a problem whose Hessian is of order 1e-18 with no step.
+    size = jnp.max(jnp.abs(e)) + jnp.finfo(e.dtype).tiny
     lo = jnp.maximum(0.0, -e[0])
-    lo = lo + 1e-12 * jnp.maximum(1.0, jnp.max(jnp.abs(e)))
+    lo = lo + 1e-12 * size
 
     def norm(lam):
         return jnp.linalg.norm(gp / (e + lam))
 
-    hi = lo + jnp.linalg.norm(g) / radius + 1.0
+    hi = lo + jnp.linalg.norm(g) / radius + size
 
     def body(_, bracket):
         a, b = bracket
