@@ -60,7 +60,7 @@ def independent_kkt(plant, K, free, margin: float) -> dict:
     the margin is within 1e-4 of its bound.
 
     Returns:
-        dict with J (scipy), alpha, the residual ``kkt`` and ``nu``.
+        dict with J (scipy, from L), J_dual (scipy, trace(B_cl^T S B_cl)), alpha, the residual ``kkt`` and ``nu``.
     """
     K = np.asarray(K, dtype=float)
     nu_, ny_ = np.asarray(plant.B2).shape[1], np.asarray(plant.C2).shape[0]
@@ -70,6 +70,7 @@ def independent_kkt(plant, K, free, margin: float) -> dict:
     L = scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T)
     S = scipy.linalg.solve_continuous_lyapunov(Acl.T, -Ccl.T @ Ccl)
     J = float(np.trace(Ccl @ L @ Ccl.T))
+    J_dual = float(np.trace(Bcl.T @ S @ Bcl))  # the same J from the other Lyapunov equation: scipy's own rounding
     gJ = 2 * (Bt.T @ S @ L @ Ct.T + D12t.T @ Ccl @ L @ Ct.T + Bt.T @ S @ Bcl @ D21t.T)
     lam, U, V = scipy.linalg.eig(Acl, left=True, right=True)
     r = int(np.argmax(lam.real))
@@ -90,7 +91,8 @@ def independent_kkt(plant, K, free, margin: float) -> dict:
     if alpha >= -margin * (1 + 1e-4):
         a, b = x * c, x * g
         nu = max(0.0, -float(a @ b) / float(a @ a)) if a @ a > 0 else 0.0
-    return dict(J=J, alpha=alpha, kkt=float(np.max(np.abs(x * (g + nu * c)), initial=0.0) / J), nu=nu)
+    return dict(J=J, J_dual=J_dual, alpha=alpha, kkt=float(np.max(np.abs(x * (g + nu * c)), initial=0.0) / J),
+                nu=nu)
 
 
 def random_plant(rng, *, unstable: bool, d21: bool, s_w: float = 1.0, s_z: float = 1.0, n_x: int = 3):

@@ -12,16 +12,17 @@ from test_sweep import (
 import jflex
 from jflex.batch import (
     aggregate_model,
-    BATCH_DEFAULTS,
     gain_schedule,
     multi_model_design,
 )
 from jflex.design import CompensatorStructure, design_compensator, ltr_cost, ltr_problem
 from jflex.design.solvers import autodiff_model, barrier_objective, Objective
 
-# q2 = 180 deg: the start (stable at q2 = 0) is unstable there, so that element must be flagged, not optimised.
+# q2 = 180 deg: the start (stable at q2 = 0) is unstable there, so that element needs a start of its own.
 SCHEDULE_Q2 = np.deg2rad([0.0, 20.0, 180.0])
 ITERATIONS = 4  # a few Newton steps: the tests check the batching, not the optimum
+#: The canonical margin-only problem at the paper's rho (the bounded default is tested in tests/test_schedule.py).
+CANONICAL = dict(rho=1e-6, constraints=(jflex.StabilityMargin(0.01),))
 
 
 @pytest.fixture(scope="session")
@@ -31,7 +32,7 @@ def start():
 
 @pytest.fixture(scope="session")
 def schedule(paper_mu_model, start):
-    return gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="map")
+    return gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="map", **CANONICAL)
 
 
 @pytest.fixture(scope="session")
@@ -47,36 +48,36 @@ def test_schedule_element_at_q2_zero_equals_single_design(schedule, paper_mu_mod
     K = jflex.full_state_design(plant).K
     np.testing.assert_allclose(schedule.stats[0]["K_full"], np.asarray(K), rtol=1e-10, atol=1e-14)
     problem = ltr_problem(plant.A, plant.B, plant.C, K, (1, 3), 1e-6)
-    single = design_compensator(problem, G0=start.G, max_iterations=ITERATIONS, mu0=BATCH_DEFAULTS["mu0"],
-                                max_inner=BATCH_DEFAULTS["max_inner"])
+    single = design_compensator(problem, G0=start.G, max_iterations=ITERATIONS)
     np.testing.assert_allclose(schedule.G[0], np.asarray(single.G), rtol=1e-8)
     np.testing.assert_allclose(schedule.cost[0], single.cost, rtol=1e-9)
     assert bool(schedule.converged[0]) == single.converged
 
 
 def test_non_converged_elements_are_flagged(schedule):
-    # 4 iterations cannot reach stationarity 1e-6; q2 = 180 deg has an infeasible warm start.
+    # 4 iterations cannot reach the KKT tolerance 1e-6: no element converged, and each says so.
     assert not np.any(schedule.converged)
-    assert [st["warm_start_feasible"] for st in schedule.stats] == [True, True, False]
     msgs = schedule.messages()
-    assert "NOT converged" in msgs[0] and "warm start violates the margin" in msgs[2], msgs
-    assert bool(schedule[2].result == jflex.design.RESULTS.no_stabilising_start)
+    assert all("NOT converged" in m for m in msgs), msgs
+    # q2 = 20 deg continues from q2 = 0; at 180 deg the 20 deg design misses the margin (the q2 = 0 start loses
+    # it beyond about 100 deg), so that element gets a start of its own (repaired or new), not skipped.
+    starts = [st["start"] for st in schedule.stats]
+    assert starts[0] == "given" and starts[1] == "continuation" and starts[2] in ("repaired", "stabilising_start")
+    assert [st["warm_start_feasible"] for st in schedule.stats] == [True, True, False]
     np.testing.assert_allclose(schedule.q2[~schedule.converged], SCHEDULE_Q2)
-    # The infeasible element was left at its start, not optimised (and not mixed into the others).
-    np.testing.assert_array_equal(schedule.G[2], np.asarray(stabilising_compensator()))
-    assert schedule.iterations[2] == 0 and schedule.iterations[0] == ITERATIONS
-    # Feasible elements keep the margin (every accepted step is feasible).
-    assert np.all(schedule.spectral_abscissa[:2] < -0.01)
+    assert list(schedule.iterations) == [ITERATIONS] * 3
+    # Every element keeps the margin (its start is inside it, every accepted step is feasible).
+    assert np.all(schedule.spectral_abscissa < -0.01)
 
 
 def test_map_schedule_gains_stabilise_by_numpy(schedule, paper_mu_model):
-    # mode="map" (the default, named here): at the two feasible grid points each element's G closes the
+    # mode="map" (the default, named here): at every grid point each element's G closes the
     # augmented loop of eq. (20) around the fast subsystem at its q2 with the margin (numpy's eigenvalues
     # of A~ - B~ G C~, built here from the plant, its redesigned LQR target and H0, P0 of (1, 3)), and the
     # full-state gain K_full stabilises the plant (numpy).
     structure = CompensatorStructure((1, 3))
     H0, P0 = np.asarray(structure.H0()), np.asarray(structure.P0())
-    for i in range(2):
+    for i in range(3):
         plant = jflex.fast_subsystem(paper_mu_model, float(SCHEDULE_Q2[i]))
         A, B, C = (np.asarray(m) for m in plant)
         N, P_w = schedule.G[i][:, :4], schedule.G[i][:, 4:]
@@ -92,10 +93,10 @@ def test_vmap_schedule_equals_map(schedule, paper_mu_model, start):
     # unbatched LAPACK calls round differently) and the same flags.
     if jax.default_backend() == "cpu":
         with pytest.warns(RuntimeWarning, match="deadlock on CPU"):
-            v = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="vmap")
+            v = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="vmap", **CANONICAL)
         np.testing.assert_array_equal(v.G, schedule.G)
     else:
-        v = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="vmap")
+        v = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, max_iterations=ITERATIONS, mode="vmap", **CANONICAL)
         np.testing.assert_allclose(v.G, schedule.G, rtol=1e-8, atol=1e-8 * np.abs(schedule.G).max())
     assert [st["warm_start_feasible"] for st in v.stats] == [st["warm_start_feasible"] for st in schedule.stats]
     np.testing.assert_array_equal(v.iterations, schedule.iterations)
@@ -186,6 +187,10 @@ def test_bad_input(paper_mu_params, paper_mu_model, start):
         gain_schedule(paper_mu_model, [0.0], jflex.FastGain.compensator(jnp.zeros((4, 5)), start.structure))
     with pytest.raises(ValueError, match="not both"):
         gain_schedule(paper_mu_model, [0.0], start, solver=jflex.design.BarrierNewton(), max_iterations=3)
+    with pytest.raises(ValueError, match="start design"):
+        gain_schedule(paper_mu_model, [0.0], start, starts=3)
+    with pytest.raises(ValueError, match="not both"):
+        gain_schedule(paper_mu_model, [0.0], start, margin=0.02, constraints=(jflex.StabilityMargin(0.01),))
     with pytest.raises(ValueError, match="BarrierNewton"):
         multi_model_design(paper_mu_params, [0.0], start, solver="barrier-newton")
 
@@ -195,6 +200,6 @@ def test_solver_object_is_the_keyword_options(schedule, multi, paper_mu_model, p
     # fields of BATCH_SOLVER): the same gains to the last bit. Four Newton steps do not reach the tolerance:
     # the multi-model result says so (not_stationary, not converged).
     solver = jflex.design.BarrierNewton(max_iterations=ITERATIONS)
-    again = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, solver=solver, mode="map")
+    again = gain_schedule(paper_mu_model, SCHEDULE_Q2, start, solver=solver, mode="map", **CANONICAL)
     np.testing.assert_array_equal(again.G, schedule.G)
     assert not multi.converged and multi.result == jflex.design.RESULTS.not_stationary

@@ -1,10 +1,29 @@
-"""Batches: sharded maps and resumable chunked runs, robustness sweeps over q2, payload and stiffness, gain schedules and multi-model designs."""
+"""Batches: sharded maps (over the devices of one process or of several, `initialize_processes`) and resumable,
+locked chunked runs, robustness sweeps over q2, payload and stiffness, the certified gain schedule over the q2 circle and multi-model designs."""
 
 from ._multimodel import BATCH_DEFAULTS as BATCH_DEFAULTS
 from ._multimodel import BATCH_SOLVER as BATCH_SOLVER
-from ._multimodel import gain_schedule as gain_schedule
+from ._schedule import gain_schedule as gain_schedule
+from ._schedule import ScheduleContinuity as ScheduleContinuity
+from ._schedule import schedule_continuity as schedule_continuity
+from ._schedule import continuity_of as continuity_of
+from ._schedule import interval_ends as interval_ends
+from ._schedule import interval_midpoints as interval_midpoints
 from ._multimodel import multi_model_design as multi_model_design
 from ._files import atomic_write as atomic_write
+from ._files import LOCK_NAME as LOCK_NAME
+from ._files import FolderInUseError as FolderInUseError
+from ._files import finish_run_record as finish_run_record
+from ._files import folder_lock as folder_lock
+from ._files import start_run_record as start_run_record
+from ._distributed import add_process_arguments as add_process_arguments
+from ._distributed import agree as agree
+from ._distributed import broadcast_from_main as broadcast_from_main
+from ._distributed import check_coordinator as check_coordinator
+from ._distributed import initialize_from_arguments as initialize_from_arguments
+from ._distributed import initialize_processes as initialize_processes
+from ._distributed import is_main_process as is_main_process
+from ._distributed import is_multi_process as is_multi_process
 from ._sharding import BATCH_AXIS as BATCH_AXIS
 from ._sharding import batch_map as batch_map
 from ._sharding import several_cpu_devices as several_cpu_devices

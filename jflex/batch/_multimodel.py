@@ -1,13 +1,4 @@
-"""Batched (gain-scheduled) and multi-model design of the fast compensator (beyond the paper).
-
-Gain scheduling (`gain_schedule`): at every q2 of a grid, the full-state LQR of
-eq. (15) is redone for the fast subsystem at that q2 (K*(q2)), and the LTR
-compensator of eq. (17-27) for it, all in one vmapped call, warm-started from
-one gain (normally the q2 = 0 design). The optimiser is the interior-point /
-trust-region Newton loop of `jflex.design` (its ``lax.while_loop`` core, which
-vmaps over problems), with the canonical formulation: minimise J(G) subject to
-a spectral abscissa of A~ - B~ G C~ of at most -margin. Every element says
-whether it converged; nothing is averaged.
+"""Multi-model design of the fast compensator (beyond the paper; the gain schedule is in `_schedule.py`).
 
 Multi-model design (`multi_model_design`): one compensator G for several
 configurations at once (q2 values and optionally payloads), minimising the sum
@@ -21,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import warnings
 from typing import Any
 
 import equinox as eqx
@@ -40,18 +30,16 @@ from ..design import (
     CompensatorStructure,
     Design,
     certify,
-    stack_designs,
     closed_loop,
     ltr_cost,
     paper_ltr_problem,
     stabilising_start,
 )
 from ..design.solvers import verdict
-from ..design.solvers import Objective, barrier_newton_run, is_feasible, phi_model, sum_models
+from ..design.solvers import Objective, barrier_newton_run, phi_model, sum_models
 from ..linalg import spectral_abscissa
-from ..model import ArmModel, ArmParams, arm_model, fast_subsystem, two_time_scale
+from ..model import ArmParams, arm_model, two_time_scale
 from ..model import paper as _paper
-from ._sharding import batch_map
 from ._sweep import (
     check_grid,
     scaled_fast_subsystem,
@@ -85,116 +73,6 @@ def _problem_at(plant, obs_indices, rho):
     # check=False: the eqx.error_if runtime check is replaced by a flag the caller reports per element.
     problem = paper_ltr_problem(plant, obs_indices, rho, check=False)
     return problem, problem.K_full
-
-
-# --------------------------------------------------------------------------- gain schedule
-
-
-def _schedule_kernel(q2, static):
-    model, start, margin, rho, solver = static
-    plant = fast_subsystem(model, q2)
-    problem, K_full = _problem_at(plant, start.structure.obs_indices, rho)
-    G0 = start.G
-    obj = Objective(problem, G0)
-    ok0 = is_feasible(obj, G0, margin, None)
-    model = phi_model(obj, "margin", margin, None)
-    mu0 = solver.mu0 * ltr_cost(problem, jnp.where(ok0, G0, 0.0), check=False)
-    st = barrier_newton_run(model, G0, jnp.where(ok0, mu0, 1.0), **solver.options())
-    G = st.G
-    lqr_ok = spectral_abscissa(plant.A - plant.B @ K_full) < 0
-    return {
-        "problem": problem,
-        "K_full": K_full,
-        "lqr_stable": lqr_ok,
-        "G": G,
-        "iterations": st.iterations,
-        "warm_start_feasible": ok0,
-    }
-
-
-def gain_schedule(
-    params: ArmParams | ArmModel,
-    q2_grid,
-    start: Any,
-    *,
-    structure: CompensatorStructure | None = None,
-    rho: float = _paper.COMPENSATOR_RHO,
-    margin: float = 0.01,
-    tol: float = KKT_TOLERANCE,
-    devices=None,
-    mode: str = "map",
-    solver: BarrierNewton | None = None,
-    **options,
-) -> Design:
-    """Redesign the full-state LQR and the LTR compensator at every q2 of a grid, in one vmapped call.
-
-    Arguments:
-        params: the arm.
-        q2_grid: 1-D grid of q2 (rad), finite.
-        start: the warm start, normally the q2 = 0 compensator design (a
-            `jflex.Design`, a compensator `jflex.FastGain`, or a gain G with ``structure``).
-        structure: the `CompensatorStructure` if ``start`` does not carry it.
-        rho: the LTR control weight (eq. 26).
-        margin: the stability margin of the canonical problem (fast time scale).
-        tol: the KKT tolerance of each element's certificate (`jflex.design.certify`, the test of a single
-            design).
-        devices: JAX devices to shard the batch over (default all).
-        mode: "map" (default): the batch is split over the devices (shard_map) and
-            each device runs its elements one after the other (``lax.map``) inside
-            one compiled call; "vmap": ``jax.vmap`` of the whole optimiser, for
-            GPUs (on CPU its batched LAPACK calls can deadlock in XLA's thread
-            pool, docs/architecture.md: there it warns and runs "map").
-        solver: the `jflex.design.BarrierNewton` each element runs (default `BATCH_SOLVER`).
-        **options: instead of ``solver``, fields of `BATCH_SOLVER` to change (`BATCH_DEFAULTS`), e.g.
-            ``max_iterations=500``.
-
-    Returns:
-        A batched `jflex.Design` (leading axis over the grid): per element ``cost``, ``G``, ``kkt``,
-        ``converged``, ``result`` (by the certificate of a single design), ``iterations``; ``q2`` (and
-        ``grid["q2"]``) the grid; ``stats[i]`` holds the element's ``K_full`` (the redesigned full-state
-        LQR gain), ``lqr_stable`` and ``warm_start_feasible`` (an element whose warm start misses the margin
-        is not optimised: ``result`` no_stabilising_start). ``design[i]`` is element i, ``messages()`` one
-        line per element.
-
-    Raises:
-        ValueError: bad grid, unknown options, or a start of the wrong shape.
-    """
-    q2 = check_grid("q2_grid", q2_grid)
-    start = fast_gain(start, structure)
-    if not start.is_compensator:
-        raise ValueError("gain_schedule needs a compensator start (G and its structure)")
-    model = arm_model(params)
-    start.check_plant(fast_subsystem(model, float(q2[0])))
-    if not rho > 0 or not margin >= 0:
-        raise ValueError(f"rho must be > 0 and margin >= 0, got rho={rho}, margin={margin}")
-    static = (model, start, jnp.asarray(float(margin)), jnp.asarray(float(rho)),
-              _batch_solver(solver, options).compiled())
-    if mode == "vmap" and all(d.platform == "cpu" for d in (jax.devices() if devices is None else devices)):
-        warnings.warn("gain_schedule(mode='vmap') can deadlock on CPU (batched LAPACK calls in XLA's thread pool); "
-                      "running mode='map' instead", RuntimeWarning, stacklevel=2)
-        mode = "map"
-    if mode == "vmap":
-        out = batch_map(_schedule_kernel, q2, static=static, devices=devices, sequential=False)
-    elif mode == "map":
-        out = batch_map(_schedule_kernel, q2, static=static, devices=devices, sequential=True)
-    else:
-        raise ValueError(f"mode must be 'map' or 'vmap', got {mode!r}")
-    margin, tol = float(margin), float(tol)
-    designs = []
-    for i in range(q2.size):
-        problem = jax.tree_util.tree_map(lambda x: x[i], out["problem"])
-        extra = dict(K_full=np.asarray(out["K_full"][i]), lqr_stable=bool(out["lqr_stable"][i]),
-                     warm_start_feasible=bool(out["warm_start_feasible"][i]))
-        if not extra["warm_start_feasible"]:
-            d = certify(problem, start.G, margin=margin, tol=tol)
-            d = dataclasses.replace(d, converged=False, result=RESULTS.no_stabilising_start,
-                                    events=(("warm_start_infeasible", {}),))
-        else:
-            d = certify(problem, out["G"][i], margin=margin, tol=tol, iterations=int(out["iterations"][i]))
-            if not extra["lqr_stable"]:
-                d = dataclasses.replace(d, converged=False, result=RESULTS.infeasible)
-        designs.append(dataclasses.replace(d, stats={**d.stats, **extra}))
-    return stack_designs(designs, grid={"q2": q2})
 
 
 # --------------------------------------------------------------------------- multi-model design

@@ -2,17 +2,21 @@
 
 `batch_map` is ``jax.vmap`` with its batch axis sharded over every available JAX
 device (a 1-D `jax.sharding.Mesh` with a `NamedSharding` on the batch axis): on a
-machine with several GPUs, or in a multi-host run started with
-``jax.distributed.initialize()``, the same call spreads the batch with no change
-by the caller; on one CPU it is a plain jitted vmap. The batch is padded to a
-multiple of the device count (by repeating its last element) and unpadded after.
+machine with several GPUs, or in a multi-process run started with
+`jflex.batch.initialize_processes` (``jax.distributed.initialize``), the same call
+spreads the batch over every process's devices with no change by the caller, and
+every process gets the whole result; on one CPU it is a plain jitted vmap. The batch
+is padded to a multiple of the device count (by repeating its last element) and
+unpadded after.
 
 `run_chunked` splits a long batch into chunks, runs each with `batch_map`, and
 writes every finished chunk to disk atomically (write to a temporary file, then
 ``os.replace``). A rerun with the same arguments loads the finished chunks and
 computes only the missing ones, so an interrupted sweep loses nothing it had
 finished. A manifest holding a fingerprint of the inputs guards against mixing
-chunks of different runs.
+chunks of different runs. In a multi-process run process 0 alone reads and writes
+the folder (its lock, the manifest, the chunks) and sends what it found to the
+others (`jflex.batch.agree`, `jflex.batch.broadcast_from_main`).
 """
 
 from __future__ import annotations
@@ -29,7 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._files import atomic_write
+from ._distributed import agree, broadcast_from_main, is_main_process, is_multi_process
+from ._files import atomic_write, folder_lock
 
 BATCH_AXIS = "batch"
 
@@ -83,22 +88,24 @@ _compiled: dict = {}
 
 
 def several_cpu_devices(devices=None) -> bool:
-    """Whether the devices are more than one CPU device (``--xla_force_host_platform_device_count``).
+    """Whether ``devices`` hold more than one CPU device of this process (``--xla_force_host_platform_device_count``).
 
     There, several devices running batched LAPACK calls (the ``vmap`` of an
     eigendecomposition, LU or triangular solve) at once can deadlock in XLA's
-    shared CPU thread pool (each call splits its batch over the pool and waits for
-    pieces queued behind the other device's), so `batch_map` maps the elements one
-    after the other on each device instead.
+    shared CPU thread pool of the process (each call splits its batch over the pool
+    and waits for pieces queued behind the other device's), so `batch_map` maps the
+    elements one after the other on each device instead. The devices of other
+    processes of a multi-process run do not count: they have pools of their own.
 
     Arguments:
         devices: the devices (default: all of ``jax.devices()``).
 
     Returns:
-        True for two or more devices, all of them CPUs.
+        True for two or more of this process's devices, all of them CPUs.
     """
     devices = jax.devices() if devices is None else list(devices)
-    return len(devices) > 1 and all(d.platform == "cpu" for d in devices)
+    local = [d for d in devices if d.process_index == jax.process_index()]
+    return len(local) > 1 and all(d.platform == "cpu" for d in local)
 
 
 def batch_map(fn: Callable, batched, *, static=None, devices=None, pad_to: int | None = None,
@@ -116,8 +123,8 @@ def batch_map(fn: Callable, batched, *, static=None, devices=None, pad_to: int |
         sequential: how each device runs its shard: False, ``jax.vmap(fn)`` (one
             batched computation); True, ``lax.map`` (the elements one after the
             other in one compiled loop, under ``jax.shard_map``). Default: True on
-            several CPU devices (`several_cpu_devices`: batched LAPACK calls can
-            deadlock there), False otherwise.
+            several CPU devices of one process (`several_cpu_devices`: batched LAPACK
+            calls can deadlock there), False otherwise.
 
     Returns:
         The pytree of results with the batch axis first, as numpy arrays.
@@ -211,6 +218,49 @@ def _write_manifest(path: str, manifest: dict) -> None:
         json.dump(manifest, f)
 
 
+def _check_manifest(out_dir: str, manifest_path: str, manifest: dict, tag: str) -> None:
+    """Write the manifest, or check the one there (ValueError: another run's; rewritten if unreadable)."""
+    os.makedirs(out_dir, exist_ok=True)
+    if not os.path.exists(manifest_path):
+        _write_manifest(manifest_path, manifest)
+        return
+    try:
+        with open(manifest_path) as f:
+            found = json.load(f)
+        if not isinstance(found, dict):
+            raise ValueError("not a JSON object")
+    except ValueError as exc:
+        warnings.warn(f"{manifest_path} is unreadable ({exc}); rewriting it (each chunk is verified on its own)",
+                      RuntimeWarning, stacklevel=4)
+        _write_manifest(manifest_path, manifest)
+        return
+    if found.get("fingerprint") != manifest["fingerprint"]:
+        raise ValueError(
+            f"{out_dir} holds chunks of another run ({tag}: fingerprint {found.get('fingerprint')}, "
+            f"this run {manifest['fingerprint']}); use another folder or delete it"
+        )
+
+
+def _finished_chunks(out_dir: str, tag: str, metas: list[dict]) -> dict[int, dict[str, np.ndarray]]:
+    """The chunks of this run already on disk, verified ({index: arrays}); the others with a warning."""
+    found = {}
+    for meta in metas:
+        path = os.path.join(out_dir, f"{tag}_chunk{meta['index']:05d}.npz")
+        if os.path.exists(path):
+            out, why = _load_chunk(path, meta)
+            if out is None:
+                warnings.warn(f"chunk file {path} is not this run's chunk {meta['index']}: {why}; recomputing it",
+                              RuntimeWarning, stacklevel=3)
+            else:
+                found[meta["index"]] = out
+    return found
+
+
+#: Test hook (tests/test_distributed.py): with ``JFLEX_TEST_EXIT_AFTER_CHUNKS=n`` in its environment, a process
+#: ends at once (``os._exit(3)``, no clean-up, as if killed) after it has computed and saved n chunks of a run.
+EXIT_AFTER_CHUNKS_ENV = "JFLEX_TEST_EXIT_AFTER_CHUNKS"
+
+
 def run_chunked(
     fn: Callable,
     batched,
@@ -231,7 +281,13 @@ def run_chunked(
     another run or another place in this one (copied over, another chunk size),
     or whose contents changed, is recomputed with a `RuntimeWarning` naming the
     file. A manifest that is unreadable is rewritten with a warning (the chunks
-    verify themselves).
+    verify themselves). The folder is locked for the run (`jflex.batch.folder_lock`).
+
+    In a multi-process run every process calls it with the same arguments;
+    process 0 alone reads and writes ``out_dir`` (which need not be shared), the
+    others get the finished chunks from it, and every process returns the whole
+    result. A rerun may use another number of processes (the fingerprint does not
+    depend on it).
 
     Arguments:
         fn: as in `batch_map`; its output must be a flat dict of arrays.
@@ -249,57 +305,53 @@ def run_chunked(
 
     Raises:
         ValueError: if out_dir holds the manifest of a run with different inputs.
+        FolderInUseError: another live run holds ``out_dir`` (its lock).
+        OSError: a file could not be written (the message names it; every process raises it).
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     size = batch_size_of(batched)
-    os.makedirs(out_dir, exist_ok=True)
     fp = fingerprint(batched, static, chunk_size, getattr(fn, "__qualname__", repr(fn)))
     manifest_path = os.path.join(out_dir, f"{tag}_manifest.json")
     n_chunks = -(-size // chunk_size)
     manifest = {"fingerprint": fp, "size": size, "chunk_size": chunk_size, "n_chunks": n_chunks}
-    if os.path.exists(manifest_path):
-        try:
-            with open(manifest_path) as f:
-                found = json.load(f)
-            if not isinstance(found, dict):
-                raise ValueError("not a JSON object")
-        except ValueError as exc:
-            warnings.warn(f"{manifest_path} is unreadable ({exc}); rewriting it (each chunk is verified on its own)",
-                          RuntimeWarning, stacklevel=2)
-            _write_manifest(manifest_path, manifest)
-        else:
-            if found.get("fingerprint") != fp:
-                raise ValueError(
-                    f"{out_dir} holds chunks of another run ({tag}: fingerprint {found.get('fingerprint')}, "
-                    f"this run {fp}); use another folder or delete it"
-                )
-    else:
-        _write_manifest(manifest_path, manifest)
-    results, computed = [], 0
-    for i in range(n_chunks):
-        path = os.path.join(out_dir, f"{tag}_chunk{i:05d}.npz")
-        lo, hi = i * chunk_size, min(size, (i + 1) * chunk_size)
-        meta = {"fingerprint": fp, "index": i, "lo": lo, "hi": hi, "chunk_size": chunk_size}
-        out = None
-        if os.path.exists(path):
-            out, why = _load_chunk(path, meta)
-            if out is None:
-                warnings.warn(f"chunk file {path} is not this run's chunk {i}: {why}; recomputing it",
-                              RuntimeWarning, stacklevel=2)
-        if out is None:
+    bounds = [(i * chunk_size, min(size, (i + 1) * chunk_size)) for i in range(n_chunks)]
+    metas = [{"fingerprint": fp, "index": i, "lo": lo, "hi": hi, "chunk_size": chunk_size}
+             for i, (lo, hi) in enumerate(bounds)]
+    stop_after = int(os.environ.get(EXIT_AFTER_CHUNKS_ENV, "0") or 0)
+    with folder_lock(out_dir, command=f"run_chunked {tag}"):
+        agree(lambda: _check_manifest(out_dir, manifest_path, manifest, tag))
+        stored = _finished_chunks(out_dir, tag, metas) if is_main_process() else {}
+        have = broadcast_from_main(np.asarray([i in stored for i in range(n_chunks)], dtype=bool))
+        results, computed = [], 0
+        for i, (lo, hi) in enumerate(bounds):
             chunk = jax.tree_util.tree_map(lambda x: np.asarray(x)[lo:hi], batched)
-            out = batch_map(fn, chunk, static=static, devices=devices, pad_to=chunk_size)
-            if not isinstance(out, dict):
-                raise TypeError("run_chunked needs fn to return a flat dict of arrays")
-            out = {k: np.asarray(v) for k, v in out.items()}
-            _save_chunk(path, out, meta)
-            computed += 1
-        results.append(out)
-        if progress is not None:
-            progress(i + 1, n_chunks)
+            if have[i]:
+                out = stored.get(i)
+                if is_multi_process():  # process 0's copy, to the processes that did not read the disk
+                    out = broadcast_from_main(out if out is not None else _empty_result(fn, chunk, static))
+            else:
+                out = batch_map(fn, chunk, static=static, devices=devices, pad_to=chunk_size)
+                if not isinstance(out, dict):
+                    raise TypeError("run_chunked needs fn to return a flat dict of arrays")
+                out = {k: np.asarray(v) for k, v in out.items()}
+                path = os.path.join(out_dir, f"{tag}_chunk{i:05d}.npz")
+                agree(lambda: _save_chunk(path, out, metas[i]))
+                computed += 1
+                if stop_after and computed >= stop_after:
+                    os._exit(3)
+            results.append(out)
+            if progress is not None:
+                progress(i + 1, n_chunks)
     merged = {k: np.concatenate([r[k] for r in results]) for k in results[0]}
     return merged, computed
+
+
+def _empty_result(fn: Callable, chunk, static) -> dict[str, np.ndarray]:
+    """Zeros shaped as ``fn``'s outputs over ``chunk`` (what a process that does not read the disk sends)."""
+    one = (lambda e, s: fn(e)) if static is None else fn
+    shapes = jax.eval_shape(jax.vmap(one, in_axes=(0, None)), chunk, static)
+    return {k: np.zeros(v.shape, v.dtype) for k, v in shapes.items()}
 
 
 def stack_pytrees(trees):

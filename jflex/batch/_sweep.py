@@ -11,8 +11,10 @@ singular value of the return difference I + L(jw) with the loop broken at the
 plant input (Fig. 2), its frequency, and the guaranteed gain and phase margins.
 
 Every grid is one vmapped computation, sharded over all JAX devices by
-`jflex.batch.batch_map`; with ``out_dir`` it runs chunk by chunk through
-`jflex.batch.run_chunked` and a rerun resumes from the finished chunks.
+`jflex.batch.batch_map` (in a multi-process run, `jflex.batch.initialize_processes`,
+over every process's devices, with process 0's design); with ``out_dir`` it runs
+chunk by chunk through `jflex.batch.run_chunked` and a rerun resumes from the
+finished chunks.
 
 Time scales. The design lives in the fast time scale tau = t / sqrt(mu0) of the
 arm it was designed for (perturbation parameter mu0). An arm with other data has
@@ -50,6 +52,7 @@ from ..model import (
     fast_subsystem_from_primed,
     two_time_scale,
 )
+from ._distributed import broadcast_from_main, is_main_process
 from ._sharding import batch_map, run_chunked
 
 #: Default frequency grid (rad per unit tau) for the minimum singular value; refined locally by golden section.
@@ -381,7 +384,7 @@ def _loop_point(plant: FastSubsystem, controller: FastGain, log_omegas) -> dict:
 
 def _q2_kernel(q2, static):
     model, controller, log_omegas = static
-    return _loop_point(fast_subsystem(model, q2), controller, log_omegas)
+    return _loop_point(fast_subsystem(model, q2), controller.at(q2), log_omegas)
 
 
 def scaled_fast_subsystem(nominal: ArmParams, mu_design, q2, payload_mass, stiffness_scale) -> FastSubsystem:
@@ -408,7 +411,7 @@ def scaled_fast_subsystem(nominal: ArmParams, mu_design, q2, payload_mass, stiff
 def _parameter_kernel(point, static):
     nominal, mu_design, controller, log_omegas = static
     plant = scaled_fast_subsystem(nominal, mu_design, point["q2"], point["payload_mass"], point["stiffness_scale"])
-    return _loop_point(plant, controller, log_omegas)
+    return _loop_point(plant, controller.at(point["q2"]), log_omegas)
 
 
 def _run(kernel, batched, static, out_dir, chunk_size, tag, devices, progress):
@@ -425,7 +428,8 @@ def _run(kernel, batched, static, out_dir, chunk_size, tag, devices, progress):
 
 def _print_progress(tag):
     def report(done, total):
-        print(f"{tag}: chunk {done}/{total}", flush=True)
+        if is_main_process():
+            print(f"{tag}: chunk {done}/{total}", flush=True)
 
     return report
 
@@ -456,9 +460,9 @@ def sweep(
         params: the arm (`ArmParams` or `ArmModel`) whose fast subsystem (eq. 14b)
             is closed with the design at every q2.
         q2_grid: 1-D array of joint-2 angles, rad (finite).
-        design: the fixed fast gain: a `jflex.FastGain`, or what `jflex.fast_gain`
-            makes one from (a `FullStateDesign`, a `jflex.Design`, a gain
-            array with ``structure``).
+        design: the fast gain: a `jflex.FastGain` (fixed, or scheduled in q2: `jflex.ScheduledGain`, then
+            closed at each q2 with its interpolated gain), or what `jflex.fast_gain` makes one from (a
+            `FullStateDesign`, a `jflex.Design`, a gain array with ``structure``).
         structure: the `CompensatorStructure` if the design does not carry it.
         nominal_q2: the configuration the design must stabilise (checked eagerly).
         frequencies: the frequency grid (rad per unit tau) for sigma_min, default
@@ -476,13 +480,15 @@ def sweep(
             design that does not stabilise the nominal point (before compiling).
     """
     q2 = check_grid("q2_grid", q2_grid)
-    controller = fast_gain(design, structure)
+    controller = broadcast_from_main(fast_gain(design, structure))  # one design for every process
     model = arm_model(params)
-    check_nominal_stability(controller, fast_subsystem(model, float(nominal_q2)), f"q2 = {nominal_q2}")
+    check_nominal_stability(controller.at(float(nominal_q2)), fast_subsystem(model, float(nominal_q2)),
+                            f"q2 = {nominal_q2}")
     log_w = _log_frequencies(frequencies)
     out = _run(_q2_kernel, q2, (model, controller, log_w), out_dir, chunk_size, f"sweep_{controller.kind}", devices,
                progress)
-    out = _direct_fallback(out, lambda i: fast_subsystem(model, float(q2[i])), controller, log_w)
+    out = _direct_fallback(out, lambda i: fast_subsystem(model, float(q2[i])), lambda i: controller.at(float(q2[i])),
+                           log_w)
     payload = np.full(q2.shape, float(model.params.payload_mass))
     return _result(out, controller.kind, q2=q2, payload_mass=payload, stiffness_scale=np.ones(q2.shape))
 
@@ -526,8 +532,9 @@ def sweep_parameters(
         "payload_masses", [float(params.payload_mass)] if payload_masses is None else payload_masses, nonnegative=True
     )
     scales = check_grid("stiffness_scales", [1.0] if stiffness_scales is None else stiffness_scales, positive=True)
-    controller = fast_gain(design, structure)
-    check_nominal_stability(controller, fast_subsystem(params, float(nominal_q2)), f"q2 = {nominal_q2}")
+    controller = broadcast_from_main(fast_gain(design, structure))  # one design for every process
+    check_nominal_stability(controller.at(float(nominal_q2)), fast_subsystem(params, float(nominal_q2)),
+                            f"q2 = {nominal_q2}")
     mu_design = two_time_scale(params, float(nominal_q2)).mu
     log_w = _log_frequencies(frequencies)
     Q2, PM, SC = np.meshgrid(q2, payload, scales, indexing="ij")
@@ -537,20 +544,20 @@ def sweep_parameters(
     out = _direct_fallback(
         out,
         lambda i: scaled_fast_subsystem(params, mu_design, *(jnp.asarray(batched[k][i]) for k in batched)),
-        controller,
+        lambda i: controller.at(float(batched["q2"][i])),
         log_w,
     )
     out = {k: np.asarray(v).reshape(Q2.shape + np.shape(v)[1:]) for k, v in out.items()}
     return _result(out, controller.kind, q2=Q2, payload_mass=PM, stiffness_scale=SC)
 
 
-def _direct_fallback(out: dict, plant_at, controller: FastGain, log_omegas) -> dict:
+def _direct_fallback(out: dict, plant_at, controller_at, log_omegas) -> dict:
     """Recompute sigma_min by direct solves where the modal evaluation is not trusted (eager, numpy).
 
     Arguments:
         out: the kernel's flat outputs (batch axis first), with the modal diagnostics.
         plant_at: index -> the `FastSubsystem` of that batch element.
-        controller: the fixed design.
+        controller_at: index -> the fixed gain at that batch element (`jflex.FastGain.at`).
         log_omegas: the frequency grid (log rad per unit tau).
 
     Returns:
@@ -562,9 +569,9 @@ def _direct_fallback(out: dict, plant_at, controller: FastGain, log_omegas) -> d
     limits = (MODAL_CONDITION_MAX, MODAL_BIORTHOGONALITY_MAX, MODAL_CHECK_RTOL)
     trusted = np.logical_and.reduce([d <= limit for d, limit in zip(diagnostics, limits)])  # NaN: not trusted
     out["modal_fallback"] = ~trusted
-    gains, structure = controller.loop_arguments()
     omegas = np.exp(np.asarray(log_omegas))
     for i in np.flatnonzero(~trusted):
+        gains, structure = controller_at(i).loop_arguments()
         sigma, omega = min_sigma_over_frequency(plant_at(i), gains, structure=structure, omegas=omegas)
         stable = bool(out["stable"][i])
         out["sigma_min"][i], out["sigma_min_frequency"][i] = sigma, omega
@@ -592,21 +599,37 @@ def q2_grid_with_zero(n_q2: int = 361) -> np.ndarray:
     return grid
 
 
-def nominal_designs(params: ArmParams | None = None, *, obs_indices=None, progress: bool = False) -> dict:
+def nominal_designs(params: ArmParams | None = None, *, obs_indices=None, progress: bool = False,
+                    which: tuple[str, ...] = ("full_state", "compensator")) -> dict:
     """The q2 = 0 designs of the model's own fast subsystem.
 
     The full-state LQR with the paper's weights (eq. 15) and the canonical
     compensator: `jflex.design.design_compensator` with its defaults on the
     LTR problem (rho = 1e-6) of that plant and that LQR gain.
 
+    Arguments:
+        params: the arm (default `ArmParams.paper_mu()`).
+        obs_indices: the compensator's measured outputs (default: the LTR problem's).
+        progress: print what is being designed.
+        which: the designs to return, among "full_state" and "compensator" (the LQR alone takes
+            a second, the compensator minutes).
+
     Returns:
-        {"full_state": FullStateDesign, "compensator": Design}.
+        {"full_state": FullStateDesign, "compensator": Design}, the keys of ``which``.
+
+    Raises:
+        ValueError: an unknown name in ``which``.
     """
     from ..design import design_compensator, full_state_design, paper_ltr_problem
 
+    unknown = set(which) - {"full_state", "compensator"}
+    if unknown or not which:
+        raise ValueError(f"which must name 'full_state' and/or 'compensator', got {tuple(which)!r}")
     params = ArmParams.paper_mu() if params is None else params
     plant = fast_subsystem(params, 0.0)
     lqr_design = full_state_design(plant)
+    if "compensator" not in which:
+        return {"full_state": lqr_design}
     kwargs = {} if obs_indices is None else {"obs_indices": tuple(obs_indices)}
     problem = paper_ltr_problem(plant, K_full=lqr_design.K, **kwargs)
     if progress:
@@ -614,6 +637,6 @@ def nominal_designs(params: ArmParams | None = None, *, obs_indices=None, progre
     compensator = design_compensator(problem)
     if progress:
         print(f"  {compensator.message}", flush=True)
-    return {"full_state": lqr_design, "compensator": compensator}
+    return {name: d for name, d in (("full_state", lqr_design), ("compensator", compensator)) if name in which}
 
 

@@ -235,7 +235,8 @@ class CompositeFullStateControl(AbstractController):
     Attributes:
         slow: the `SlowControl` (eq. 12-13).
         fast: the full-state `FastGain` K_f = [K_Pf K_Df] (2, 8) of the LQR design
-            (u_f = -K_f x); a (2, 8) array or a `FullStateDesign` is converted with
+            (u_f = -K_f x), fixed or scheduled in q2 (then K_f(q2) at the measured q2
+            of each sample); a (2, 8) array or a `FullStateDesign` is converted with
             `fast_gain`.
         zs_rate: "slow_model" (default: subtract the rate of z_s along the slow
             model's motion) or "neglect" (dz_f/dt = K d_dot). Static.
@@ -250,14 +251,14 @@ class CompositeFullStateControl(AbstractController):
             raise ValueError(f"zs_rate must be one of {_ZS_RATES}, got {self.zs_rate!r}")
         if self.fast.is_compensator:
             raise ValueError("CompositeFullStateControl needs a full-state gain K_f, got a compensator")
-        if self.fast.K.shape != (2, 8):
-            raise ValueError(f"K_f must have shape (2, 8), got {self.fast.K.shape}")
+        if self.fast.K.shape[-2:] != (2, 8):
+            raise ValueError(f"K_f must have shape (2, 8), got {self.fast.K.shape[-2:]}")
 
     def output(self, model, t, theta, theta_dot, state):
         del state
         u_s, z_s, z_f, z_f_dot, mu = self.slow.fast_variables(model, t, theta, theta_dot, self.zs_rate)
         x = jnp.concatenate([z_f, jnp.sqrt(mu) * z_f_dot])
-        u_f = -self.fast.K @ x
+        u_f = -self.fast.at(theta[1]).K @ x
         return ControlSignals(u_s + u_f, u_s, u_f, z_f, z_s)
 
 
@@ -271,10 +272,14 @@ class CompositeOutputControl(AbstractController):
     Attributes:
         slow: the `SlowControl`.
         fast: the compensator `FastGain` (G = [N P_w] with N (p, 4), P_w (p, 2), and
-            its `CompensatorStructure` giving H0, P0 of eq. 18-19); a
-            `jflex.Design` is converted with `fast_gain`.
+            its `CompensatorStructure` giving H0, P0 of eq. 18-19), fixed or
+            scheduled in q2; a `jflex.Design` is converted with `fast_gain`. A
+            scheduled compensator runs G(q2(t_k)) at the measured q2 of each sample:
+            its ZOH discretisation is recomputed at every sample for that G (q2 held
+            over the interval), in the fixed coordinates of the observer canonical
+            form (jflex/control/_scheduled_gain.py says why that is safe).
         Ad, Bd: the discretised compensator w_{k+1} = Ad w_k + Bd z_f,k (None until
-            `discretise` is called; `jflex.simulate` calls it).
+            `discretise` is called; `jflex.simulate` calls it; None for a scheduled gain).
         dt: the sampling period Ad and Bd were computed for (static; None before).
     """
 
@@ -289,18 +294,20 @@ class CompositeOutputControl(AbstractController):
             raise ValueError("CompositeOutputControl needs a compensator gain (G and its CompensatorStructure)")
         p = self.order
         for name, shape in {"N": (p, 4), "P_w": (p, 2)}.items():
-            if getattr(self.fast, name).shape != shape:
-                raise ValueError(f"{name} must have shape {shape} (p = {p}), got {getattr(self.fast, name).shape}")
+            if getattr(self.fast, name).shape[-2:] != shape:
+                raise ValueError(f"{name} must have shape {shape} (p = {p}), got {getattr(self.fast, name).shape[-2:]}")
 
     @property
     def order(self) -> int:
         """The compensator order p."""
         return self.fast.order
 
-    def tau_matrices(self):
-        """(F, G): dw/dtau = F w + G y with F = P0 - P_w H0, G = -N (eq. 17 closed on u_t)."""
-        F, N_in, _ = self.fast.compensator_matrices()
-        return F, N_in
+    def tau_matrices(self, q2=None):
+        """(F, G): dw/dtau = F w + G y with F = P0 - P_w H0, G = -N (eq. 17 closed on u_t); a scheduled
+        compensator's at q2 (required then)."""
+        if self.fast.is_scheduled and q2 is None:
+            raise ValueError("a scheduled compensator's matrices depend on q2: pass q2")
+        return _tau(self.fast.at(q2) if self.fast.is_scheduled else self.fast)
 
     def init_state(self, model):
         del model
@@ -310,14 +317,20 @@ class CompositeOutputControl(AbstractController):
         """The controller model's perturbation parameter mu (at q2 = 0), the tau = t / sqrt(mu) of the design."""
         return two_time_scale(self.slow.controller_model(model), 0.0).mu
 
-    def discretise(self, model, dt):
-        mu = self._mu(model)
-        F, G = self.tau_matrices()
+    def _zoh(self, fast: FastGain, mu, dt):
+        """(Ad, Bd) of the exact ZOH discretisation at period dt of the fixed compensator ``fast`` (t-time)."""
+        F, G = _tau(fast)
         p = self.order
         scale = 1.0 / jnp.sqrt(mu)
         augmented = jnp.zeros((p + 4, p + 4)).at[:p, :p].set(F * scale).at[:p, p:].set(G * scale)
         E = jsl.expm(augmented * dt)
-        return dataclasses.replace(self, Ad=E[:p, :p], Bd=E[:p, p:], dt=float(dt))
+        return E[:p, :p], E[:p, p:]
+
+    def discretise(self, model, dt):
+        if self.fast.is_scheduled:  # discretised at every sample, for the gain at that sample's q2 (update)
+            return dataclasses.replace(self, Ad=None, Bd=None, dt=float(dt))
+        Ad, Bd = self._zoh(self.fast, self._mu(model), dt)
+        return dataclasses.replace(self, Ad=Ad, Bd=Bd, dt=float(dt))
 
     def output(self, model, t, theta, theta_dot, state):
         u_s, z_s, z_f, _, _ = self.slow.fast_variables(model, t, theta, theta_dot)
@@ -327,13 +340,23 @@ class CompositeOutputControl(AbstractController):
     def rate(self, model, t, theta, theta_dot, state):
         signals = self.output(model, t, theta, theta_dot, state)
         mu = self._mu(model)
-        F, G = self.tau_matrices()
+        F, G = self.tau_matrices(theta[1] if self.fast.is_scheduled else None)
         return (F @ state + G @ signals.z_f) / jnp.sqrt(mu)
 
     def update(self, model, t, theta, theta_dot, state, signals):
-        if self.Ad is None:
+        if self.dt is None or (self.Ad is None and not self.fast.is_scheduled):
             raise ValueError("CompositeOutputControl.update needs discretise(model, dt) first")
-        return self.Ad @ state + self.Bd @ signals.z_f
+        if self.fast.is_scheduled:
+            Ad, Bd = self._zoh(self.fast.at(theta[1]), self._mu(model), self.dt)
+        else:
+            Ad, Bd = self.Ad, self.Bd
+        return Ad @ state + Bd @ signals.z_f
+
+
+def _tau(fast: FastGain):
+    """(F, G) of a fixed compensator gain (see `CompositeOutputControl.tau_matrices`)."""
+    F, N_in, _ = fast.compensator_matrices()
+    return F, N_in
 
 
 # --------------------------------------------------------------------------- fast designs
@@ -415,7 +438,8 @@ def paper_controllers(
             printed H'22s, H'21s (`paper_fast_subsystem`; applied to the jflex
             model this is a mismatch, the model does not reproduce the printed
             matrices); or what `fast_design` returns, {"full_state": FastGain,
-            "compensator": FastGain} (either may be left out), or one `FastGain`.
+            "compensator": FastGain} (either may be left out), or one `FastGain`;
+            each fixed or scheduled in q2 (`jflex.ScheduledGain`).
         reference: the reference trajectory (default: the Section-4 manoeuvre).
         zs_rate: how the full-state law forms dz_f/dt (see
             `CompositeFullStateControl`).

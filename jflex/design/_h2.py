@@ -477,9 +477,9 @@ def _stabilise_theta(problems, theta, target, *, max_stages=60, inner=25):
 # --------------------------------------------------------------------------- result and design
 
 
-#: The polishing run of `h2_design` from an end point that misses the KKT test (the same interior point at the
-#: smallest barrier weights, stages ended at a relative stationarity of 1e-13).
-H2_POLISH = BarrierNewton(mu0=1e-10, inner_tol=1e-13)
+#: The polishing run of `h2_design` from an end point that misses the KKT test: the same interior point from the
+#: smallest barrier weight (only mu0 differs from the default run, so it reuses the run's compiled program).
+H2_POLISH = BarrierNewton(mu0=1e-10)
 #: A polished point is kept if its J is at most this much (relative) above the end point's, or the two Lyapunov
 #: solvers' disagreement on J there if larger: J's rounding.
 H2_POLISH_NOISE = 100 * float(np.finfo(float).eps)

@@ -1,4 +1,4 @@
-"""The ``jflex`` command line: ``jflex reproduce --out DIR`` (the main job), ``jflex tune --out DIR``, ``jflex sweep --out DIR``."""
+"""The ``jflex`` command line: ``jflex reproduce --out DIR`` (the main job), ``jflex tune --out DIR``, ``jflex sweep --out DIR``, ``jflex schedule --out DIR``."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import argparse
 import os
 import sys
 import time
+
+from ..batch import FolderInUseError, add_process_arguments, folder_lock, initialize_from_arguments
 
 
 def check_output_folder(path: str) -> str:
@@ -106,11 +108,31 @@ def _tune(args) -> int:
 
 def _sweep(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
+    from ..batch import finish_run_record, is_main_process, nominal_designs, start_run_record
     from ._sweep_report import sweep_command
 
     start = time.perf_counter()
-    out = sweep_command(args.out, n_q2=args.n_q2, quick=args.quick, progress=not args.no_progress)
-    print(f"wrote {out['csv']}, {out['plot']} and {out['summary']} in {time.perf_counter() - start:.1f} s")
+    which = ("full_state", "compensator") if args.design == "both" else (args.design,)
+    # a rerun of this folder with other options is refused here, before any design
+    start_run_record(args.out, "sweep", {"n_q2": args.n_q2, "quick": args.quick, "designs": list(which),
+                                         "chunk_size": args.chunk_size})
+    designs = nominal_designs(which=which, progress=not args.no_progress and is_main_process())
+    out = sweep_command(args.out, n_q2=args.n_q2, quick=args.quick, designs=designs, chunk_size=args.chunk_size,
+                        progress=not args.no_progress and is_main_process())
+    finish_run_record(args.out, "sweep", [out["csv"], out["plot"], out["summary"]])
+    if is_main_process():
+        print(f"wrote {out['csv']}, {out['plot']} and {out['summary']} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def _schedule(args) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from ._schedule_report import schedule_command
+
+    start = time.perf_counter()
+    out = schedule_command(args.out, n_grid=args.grid, quick=args.quick, progress=not args.no_progress)
+    print(f"wrote {out['csv']}, {out['json']}, {out['markdown']} and {len(out['plots'])} figures in "
+          f"{time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -138,15 +160,42 @@ def main(argv: list[str] | None = None) -> int:
     sw.add_argument("--n-q2", type=int, default=361, help="number of q2 values (odd, so that q2 = 0 is one)")
     sw.add_argument("--quick", action="store_true", help="61 values of q2 (smoke run)")
     sw.add_argument("--no-progress", action="store_true", help="no progress output")
+    sw.add_argument("--design", choices=("both", "full_state", "compensator"), default="both",
+                    help="the q2 = 0 designs to sweep (full_state alone: no compensator design, seconds)")
+    sw.add_argument("--chunk-size", type=int, default=64, help="q2 values per resumable chunk file")
+    add_process_arguments(sw)
     sw.set_defaults(func=_sweep)
+    sc = sub.add_parser("schedule", help="the certified gain schedule over the q2 circle: schedule.csv, "
+                        "schedule.json, schedule.md, figures")
+    sc.add_argument("--out", required=True, help="output folder")
+    sc.add_argument("--grid", type=int, default=361, help="number of q2 values on [-pi, pi] (odd, so that q2 = 0 "
+                    "is one)")
+    sc.add_argument("--quick", action="store_true", help="9 values of q2 and a short multi-model run (smoke run)")
+    sc.add_argument("--no-progress", action="store_true", help="no progress output")
+    add_process_arguments(sc)  # --processes N --process-id I --coordinator HOST:PORT (docs/distributed.md)
+    sc.set_defaults(func=_schedule)
     args = parser.parse_args(argv)
     if args.command == "sweep" and (args.n_q2 < 3 or args.n_q2 % 2 == 0):
         parser.error(f"--n-q2 must be odd and >= 3 (so that q2 = 0 is on the grid), got {args.n_q2}")
+    if args.command == "schedule" and (args.grid < 3 or args.grid % 2 == 0):
+        parser.error(f"--grid must be odd and >= 3 (so that q2 = 0 is on the grid), got {args.grid}")
+    if args.command == "sweep" and args.chunk_size < 1:
+        parser.error(f"--chunk-size must be >= 1, got {args.chunk_size}")
     try:
         check_output_folder(args.out)
+        if hasattr(args, "coordinator"):  # a command with --processes (add_process_arguments): before any JAX call
+            initialize_from_arguments(args)
     except ValueError as exc:
         parser.error(str(exc))
-    return args.func(args)
+    try:
+        with folder_lock(args.out, command=f"jflex {args.command}"):
+            return args.func(args)
+    except FolderInUseError as exc:  # another run's folder: refused before any computation
+        parser.error(str(exc))
+    except OSError as exc:  # a write failed (full disk, read-only folder): the message names the file
+        print(f"jflex {args.command}: error: {exc}; the run did not finish (files already written are whole, "
+              "and a rerun resumes)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -8,7 +8,9 @@ import os
 import numpy as np
 
 from ..batch import (
+    agree,
     atomic_write,
+    is_main_process,
     SWEEP_CSV_COLUMNS,
     SweepResult,
     nominal_designs,
@@ -109,7 +111,9 @@ def sweep_command(
     Writes ``DIR/sweep_q2.csv`` (one row per (q2, design), columns
     `SWEEP_CSV_COLUMNS`), ``DIR/sweep_q2.png`` (damping, sigma_min and spectral
     abscissa against q2, unstable regions shaded) and ``DIR/sweep_q2.txt`` (a
-    summary). The sweeps run chunk by chunk under ``DIR/chunks`` and resume.
+    summary). The sweeps run chunk by chunk under ``DIR/chunks`` and resume. In a
+    multi-process run (`jflex.batch.initialize_processes`) every process calls it,
+    the sweeps are shared over all their devices, and process 0 writes the files.
 
     Arguments:
         out_dir: the output folder (created).
@@ -138,13 +142,17 @@ def sweep_command(
             print(f"sweeping the {name} design over {grid.size} values of q2", flush=True)
         results[name] = sweep(params, grid, designs[name], out_dir=os.path.join(out_dir, "chunks"), chunk_size=chunk_size,
                               progress=progress)
-    csv_path = write_sweep_csv(os.path.join(out_dir, "sweep_q2.csv"), list(results.values()))
-    plot_path = plot_sweep(os.path.join(out_dir, "sweep_q2.png"), results)
+    csv_path, plot_path, summary_path = (os.path.join(out_dir, f"sweep_q2.{ext}") for ext in ("csv", "png", "txt"))
     lines = [summarise_sweep(name, res) for name, res in results.items()]
-    summary_path = os.path.join(out_dir, "sweep_q2.txt")
-    with atomic_write(summary_path) as f:
-        f.write("\n".join(lines) + "\n")
-    if progress:
+
+    def write():  # process 0 of a multi-process run writes; every process gets its error, if any
+        write_sweep_csv(csv_path, list(results.values()))
+        plot_sweep(plot_path, results)
+        with atomic_write(summary_path) as f:
+            f.write("\n".join(lines) + "\n")
+
+    agree(write)
+    if progress and is_main_process():
         print("\n".join(lines))
     return {"csv": csv_path, "plot": plot_path, "summary": summary_path, "results": results}
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..control import ReferenceTrajectory
+from ..control import ReferenceTrajectory, paper_controllers
 from ..model import ArmParams
 from ..model import paper as _paper
 from ..validation import is_concrete
@@ -84,6 +84,31 @@ class Scenario(eqx.Module):
     def reference(self) -> ReferenceTrajectory:
         """The `jflex.ReferenceTrajectory` q_d(t) of this manoeuvre."""
         return ReferenceTrajectory(self.q_start, self.q_end, self.T)
+
+    def controllers(self, params: ArmParams | None = None, fast=None, zs_rate: str = "slow_model") -> dict:
+        """The slow and composite controllers for this manoeuvre, as `jflex.paper_controllers` gives them for the
+        paper's: the paper's slow gains with this scenario's reference q_d(t), and the fast gains ``fast``.
+
+        Arguments:
+            params: the arm the controllers compute with (perfect compensation) and the fast gains are designed
+                on when ``fast`` is None; None: the scenario's own arm.
+            fast: what `jflex.paper_controllers` takes as ``design``: None or "model" (designed on the arm's
+                fast subsystem at q2 = 0), a `jflex.FastGain`, fixed or scheduled in q2 (`jflex.ScheduledGain`),
+                or a dict {"full_state": FastGain, "compensator": FastGain}.
+            zs_rate: how the full-state law forms dz_f/dt (`jflex.CompositeFullStateControl`).
+
+        Returns:
+            {"slow": ..., "composite_full_state": ... for a full-state gain, "composite_output": ... for a
+            compensator}; simulate them with ``theta0`` at rest at ``q_start`` (`jflex.simulate`'s default: the
+            reference's q_d(0)).
+
+        Raises:
+            ValueError: no arm (neither ``params`` nor the scenario's), or what `jflex.paper_controllers` raises.
+        """
+        arm = self.params if params is None else params
+        if arm is None:
+            raise ValueError("Scenario.controllers: give params (the scenario has no arm of its own)")
+        return paper_controllers(arm, fast, reference=self.reference(), zs_rate=zs_rate)
 
     def describe(self) -> dict:
         """Plain numbers (for reports): q_start, q_end (rad), T, t_final (s), payload_mass (kg, None: the tuned arm's)."""

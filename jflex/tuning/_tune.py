@@ -30,6 +30,11 @@ log|z| / h <= -stability_margin (a continuous-time decay rate, 1/s); a
 violation v adds stability_weight * v^2 to F (a quadratic penalty, zero while
 the constraint holds).
 
+A gain scheduled in q2 (`jflex.ScheduledGain`) is tuned at every node of its
+grid at once: gain0 is the stack of node values, and the simulation interpolates
+it at the measured q2 of every sample, so the gradient reaches every node the
+manoeuvres pass by (a node no manoeuvre's q2 comes near keeps a zero gradient).
+
 The gains are parametrised relative to the start: gain = gain0 + scale * delta,
 scale = |gain0| + 0.01 max|gain0| entrywise, delta = 0 at the start, so that one
 unit of delta is a change of the entry's own size.
@@ -58,6 +63,7 @@ from ..control import (
     AbstractController,
     CompositeFullStateControl,
     CompositeOutputControl,
+    FastGain,
     ReferenceTrajectory,
     fast_design,
     paper_controllers,
@@ -424,7 +430,11 @@ def tune(
         params: the arm (`jflex.ArmParams`) of the scenarios without their own.
         controller0: the start, a `CompositeFullStateControl` (its K_f is tuned)
             or a `CompositeOutputControl` (its G = [N P_w] is tuned; the
-            structure H0, P0 stays); None: the LTR design (`ltr_controller`).
+            structure H0, P0 stays); a `jflex.FastGain` (the composite controller
+            of `jflex.paper_controllers` with it); None: the LTR design
+            (`ltr_controller`). A gain scheduled in q2 (`jflex.ScheduledGain`) is
+            tuned at every node (gain0 is the (n_q2, ...) stack of node values; the
+            grid stays), the interpolation at the measured q2 inside the simulation.
         scenarios: the `Scenario`s of the cost (vmapped, grouped by t_final).
         held_out: scenarios evaluated before and after, never seen by the optimiser.
         objective: "tip_error", "tip_vibration" or "elastic_energy" (V_s).
@@ -474,6 +484,9 @@ def tune(
                              "cost is zero for every gain and F takes its log; tune on manoeuvres that move")
     if controller0 is None:
         controller0 = ltr_controller(params, **(design_options or {}))
+    elif isinstance(controller0, FastGain):
+        name = "composite_output" if controller0.is_compensator else "composite_full_state"
+        controller0 = paper_controllers(params, controller0)[name]
 
     problem = tuning_problem(params, controller0, scenarios, settings)
     delta0 = jnp.zeros_like(controller0.fast.gain)

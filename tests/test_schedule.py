@@ -1,0 +1,138 @@
+"""The certified gain schedule over the q2 circle (jflex/batch/_schedule.py) and ``jflex schedule``."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+from test_sweep import stabilising_compensator  # the same cached start as tests/test_sweep.py
+
+import jflex
+from jflex.batch import interval_ends, schedule_continuity
+from jflex.design import CompensatorStructure, closed_loop, design_compensator, paper_ltr_problem
+
+BOUNDED = (jflex.StabilityMargin(0.01), jflex.PoleBound(1000.0))
+# Over the circle: 5 deg from q2 = 0 (continuation), then 85-95 deg steps (a start of its own, mostly); sorted,
+# so that the continuation goes 0 -> 5 -> 90 -> 180 and 0 -> -90 -> -180.
+GRID_DEG = np.array([-180.0, -90.0, 0.0, 5.0, 90.0, 180.0])
+
+
+@pytest.fixture(scope="module")
+def start():
+    return jflex.FastGain.compensator(stabilising_compensator(), CompensatorStructure((1, 3)))
+
+
+@pytest.fixture(scope="module")
+def schedule(paper_mu_model, start):
+    return jflex.gain_schedule(paper_mu_model, np.deg2rad(GRID_DEG), start)
+
+
+def _problem(model, q2):
+    return paper_ltr_problem(jflex.fast_subsystem(model, float(q2)), (1, 3), 1e-2)
+
+
+@pytest.mark.slow
+def test_every_element_has_a_start_and_meets_the_constraints(schedule, paper_mu_model):
+    # No element skipped: each has a start, a finite J and, by numpy's eigenvalues of the closed loop of eq. (20)
+    # built here from the plant at its q2 (not from the schedule's problem), the margin 0.01 and the bound 1000.
+    # (The q2 = 0 element ends on both bounds, abscissa -0.01 and |lambda| 1000; at 5 deg its gain has abscissa
+    # -0.00993, outside the margin, and the repair by `stabilising_start` overshoots the bound (|lambda| 2373), so
+    # the 5 deg element takes a new start, not the continuation: a known defect of the continuation, issue 27.)
+    starts = [st["start"] for st in schedule.stats]
+    assert "none" not in starts and starts[2] == "given", starts
+    assert np.all(np.isfinite(schedule.cost))
+    structure = CompensatorStructure((1, 3))
+    H0, P0 = np.asarray(structure.H0()), np.asarray(structure.P0())
+    for i, q in enumerate(np.deg2rad(GRID_DEG)):
+        A, B, C = (np.asarray(m) for m in jflex.fast_subsystem(paper_mu_model, float(q)))
+        N, P_w = schedule.G[i][:, :4], schedule.G[i][:, 4:]
+        ev = np.linalg.eigvals(np.block([[A, -B @ H0], [-N @ C, P0 - P_w @ H0]]))
+        assert ev.real.max() <= -0.01 * (1 - 1e-8) and np.abs(ev).max() <= 1000.0 * (1 + 1e-8)
+        assert schedule.stats[i]["lqr_stable"] and np.linalg.eigvals(A - B @ schedule.stats[i]["K_full"]).real.max() < 0
+
+
+@pytest.mark.slow
+def test_certified_elements_by_independent_checks(schedule, paper_mu_model):
+    # Each certified element: J by scipy's Lyapunov solver (eq. 21-22: J = tr(Q~ L), A_c L + L A_c^T + X0 = 0) to
+    # 1e-8, and the relative KKT residual recomputed by jflex.kkt_residual (autodiff gradients of J and of the
+    # active eigenvalues) within the tolerance 1e-6.
+    certified = np.flatnonzero(schedule.converged)
+    assert certified.size >= 4, schedule.messages()
+    for i in certified:
+        pr = _problem(paper_mu_model, schedule.q2[i])
+        G = schedule.G[i]
+        Ac = np.asarray(closed_loop(pr, G))
+        L = scipy.linalg.solve_continuous_lyapunov(Ac, -np.asarray(pr.X0))
+        Qt = np.asarray(pr.Q) + np.asarray(pr.C_aug).T @ G.T @ np.asarray(pr.R) @ G @ np.asarray(pr.C_aug)
+        np.testing.assert_allclose(schedule.cost[i], np.trace(Qt @ L), rtol=1e-8)
+        kkt = jflex.kkt_residual(pr, G, margin=0.01, max_pole_magnitude=1000.0)
+        assert kkt["kkt"] <= 1e-6 and set(kkt["active"]) == set(schedule[i].active)
+
+
+@pytest.mark.slow
+def test_q2_zero_element_equals_a_single_design(schedule, paper_mu_model, start):
+    # The element at q2 = 0 is the single design's run (design_compensator from the same start with the same
+    # options: one interior-point run, the active-set phase) inside one compiled lax.map instead of compiled
+    # chunks: the same iterates up to rounding, so the same KKT point: J to 1e-7 (measured 9.6e-9 with numpy's
+    # BLAS on one thread, 4.7e-8 on two: 1915.40887 vs 1915.40896) and G to 1e-4 of its largest entry (measured
+    # 3.7e-5: the bounded face is so flat that two KKT points within the tolerance lie that far apart in G).
+    single = design_compensator(_problem(paper_mu_model, 0.0), G0=start.G, constraints=BOUNDED)
+    assert single.converged
+    np.testing.assert_allclose(schedule.cost[2], single.cost, rtol=1e-7)
+    np.testing.assert_allclose(schedule.G[2], np.asarray(single.G), rtol=0, atol=1e-4 * np.abs(single.G).max())
+    assert bool(schedule.converged[2])
+
+
+def _smooth_circle(q):
+    base = np.arange(1.0, 21.0).reshape(4, 5)
+    return base[None] * (1.0 + 0.3 * np.sin(q))[:, None, None]
+
+
+def test_branch_switch_detection_on_a_known_jump():
+    # Gains smooth on the circle (10 deg steps: relative jumps <= 0.3 * 0.17 = 0.05), except on a second branch
+    # (3 G) for q2 in (100, 150] deg: a jump of about |2G| / |3G| = 0.67 entering and leaving it. Exactly those two
+    # intervals are switches; none where the branch is smooth (the wrap-around 180 -> -170 included).
+    q = np.deg2rad(np.arange(-170.0, 181.0, 10.0))
+    G = _smooth_circle(q)
+    other = (q > np.deg2rad(100.5)) & (q < np.deg2rad(150.5))
+    G[other] *= 3.0
+    c = schedule_continuity(q, G, cost=np.arange(q.size, dtype=float))
+    switches = [(round(np.degrees(a)), round(np.degrees(b))) for a, b in zip(c.q2_left[c.switch], c.q2_right[c.switch])]
+    assert switches == [(100, 110), (150, 160)]
+    # Both ends are multiples s(q) = 1 + 0.3 sin q of the same matrix: the jump is |3 s_b - s_a| / (3 s_b) in
+    # and |s_b - 3 s_a| / (3 s_a) out (about 2/3, plus the smooth change over the step).
+    s_ = lambda d: 1.0 + 0.3 * np.sin(np.deg2rad(d))  # noqa: E731
+    expected = [abs(3 * s_(110) - s_(100)) / (3 * s_(110)), abs(s_(160) - 3 * s_(150)) / (3 * s_(150))]
+    np.testing.assert_allclose(c.jump[c.switch], expected, rtol=1e-12)
+    assert c.jump.size == q.size  # the circle closes: 36 intervals for 36 points
+    # Scale-free: the same gains in other units give the same switches.
+    assert np.array_equal(schedule_continuity(q, 1e6 * G).switch, c.switch)
+    # Without a midpoint check, nothing counts as interpolable.
+    assert not c.interpolable.any()
+
+
+def test_continuity_of_a_grid_that_does_not_close():
+    # [0, 90] deg does not cover the circle: n - 1 intervals, no wrap-around.
+    q = np.deg2rad(np.arange(0.0, 91.0, 10.0))
+    left, right = interval_ends(q)
+    assert list(left) == list(range(9)) and list(right) == list(range(1, 10))
+    c = schedule_continuity(q, _smooth_circle(q), midpoint_abscissa=np.full(9, -0.02))
+    assert not c.switch.any() and c.interpolable.all()
+    with pytest.raises(ValueError, match="midpoint_abscissa"):
+        schedule_continuity(q, _smooth_circle(q), midpoint_abscissa=np.zeros(3))
+
+
+@pytest.mark.slow
+def test_schedule_cli_smoke(tmp_path):
+    # jflex schedule on the smallest circle grid (-180, 0, 180 deg) writes its files; the CSV has one row per q2
+    # and the JSON's count of certified elements is that of the CSV.
+    import csv
+    import json
+
+    from jflex.report import main
+
+    assert main(["schedule", "--out", str(tmp_path), "--grid", "3", "--quick", "--no-progress"]) == 0
+    for name in ("schedule.csv", "schedule.json", "schedule.md", "schedule.png", "schedule_sweep.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    rows = list(csv.DictReader(open(tmp_path / "schedule.csv")))
+    assert [float(r["q2_deg"]) for r in rows] == [-180.0, 0.0, 180.0]
+    summary = json.load(open(tmp_path / "schedule.json"))["summary"]
+    assert summary["certified"] == sum(r["converged"] == "True" for r in rows)
