@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from jflex.design import closed_loop, design_compensator, kkt_residual, ltr_cost, moerder_calise
+from jflex.design import closed_loop, design_compensator, kkt_residual, ltr_cost, moerder_calise, stabilising_start
 from jflex.design.derivatives import ltr_gradient
 from jflex.design.solvers import barrier_newton_host, Objective, barrier_newton_run, phi_model
 
@@ -31,6 +31,17 @@ def test_stabilising_start_has_margin(paper_problem, start):
     # G = 0 has abscissa 0 (undamped plant, nilpotent P0); the start must clear -0.05.
     assert _abscissa(paper_problem, np.zeros((4, 6))) > -1e-9
     assert _abscissa(paper_problem, start) < -0.05
+
+
+def test_stabilising_start_can_keep_a_pole_bound(paper_problem, start):
+    """From the start (abscissa below -0.05), move the abscissa down to -0.2 with every pole kept inside r = 1.5
+    times the start's largest |lambda|: by numpy's eigenvalues the result meets both (the bound is a barrier
+    at every step, so no iterate leaves it)."""
+    ev = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, start)))
+    r = 1.5 * float(np.max(np.abs(ev)))
+    G, ok = stabilising_start(paper_problem, start, target_abscissa=-0.2, max_pole_magnitude=r)
+    ev = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, G)))
+    assert ok and ev.real.max() < -0.2 and np.abs(ev).max() < r
 
 
 def test_g0_that_does_not_stabilise_is_rejected(paper_problem):

@@ -34,8 +34,8 @@ def test_every_element_has_a_start_and_meets_the_constraints(schedule, paper_mu_
     # No element skipped: each has a start, a finite J and, by numpy's eigenvalues of the closed loop of eq. (20)
     # built here from the plant at its q2 (not from the schedule's problem), the margin 0.01 and the bound 1000.
     # (The q2 = 0 element ends on both bounds, abscissa -0.01 and |lambda| 1000; at 5 deg its gain has abscissa
-    # -0.00993, outside the margin, and the repair by `stabilising_start` overshoots the bound (|lambda| 2373), so
-    # the 5 deg element takes a new start, not the continuation: a known defect of the continuation, issue 27.)
+    # -0.00993, outside the margin, and the repair by `stabilising_start` moves the poles past the bound
+    # (|lambda| 2373), so the 5 deg element takes a new start: docs/gain_schedule.md, "Where it does not hold".)
     starts = [st["start"] for st in schedule.stats]
     assert "none" not in starts and starts[2] == "given", starts
     assert np.all(np.isfinite(schedule.cost))

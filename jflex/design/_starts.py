@@ -29,8 +29,10 @@ def stabilising_start(
     target_abscissa: float = -0.05,
     max_stages: int = 60,
     inner: int = 25,
+    max_pole_magnitude: float | None = None,
 ) -> tuple[Float[Array, "p q"], bool]:
-    """A gain whose closed loop has spectral abscissa below ``target_abscissa``.
+    """A gain whose closed loop has spectral abscissa below ``target_abscissa`` (and, if given, every pole
+    inside ``max_pole_magnitude``).
 
     Shift continuation: for a bound c above the current abscissa, the smooth
     function log trace X_c, (A_c(G) - c I) X + X (.)^T + I = 0, finite iff
@@ -47,6 +49,10 @@ def stabilising_start(
         target_abscissa: stop when alpha(A_c) < this value (for every problem).
         max_stages: number of shift updates at most.
         inner: trust-region steps per shift.
+        max_pole_magnitude: optional bound r on every closed-loop |lambda|, kept at every step (the stage
+            function adds the pole-magnitude barrier, `jflex.PoleBound`'s, and is infinite outside it): for
+            moving a gain that already meets the bound back inside the margin without leaving the bound
+            (G0 must then meet it; ``success`` also requires it).
 
     Returns:
         (G, success).
@@ -63,9 +69,13 @@ def stabilising_start(
     def abscissa(G):
         return max(float(spectral_abscissa(closed_loop(p, G))) for p in problems)
 
-    return shift_continuation(abscissa, lambda G, c: barrier_newton_host(
-        _stabilise_model, (problems, c), G, jnp.asarray(0.0), shift_stage_options(inner)).G,
+    r = None if max_pole_magnitude is None else jnp.asarray(float(max_pole_magnitude))
+    G, ok = shift_continuation(abscissa, lambda G, c: barrier_newton_host(
+        _stabilise_model, (problems, c, r), G, jnp.asarray(0.0), shift_stage_options(inner)).G,
         G, target_abscissa, max_stages)
+    if r is not None:
+        ok = ok and all(float(jnp.max(jnp.abs(_eigvals(closed_loop(p, G))))) < float(r) for p in problems)
+    return G, ok
 
 
 def shift_continuation(abscissa, stage, x, target: float, max_stages: int):
@@ -163,14 +173,20 @@ def _perturbations(problem, base, tries, *, seed, spread, target_abscissa, max_p
             yield jnp.asarray(G)
 
 
-def _stabilise_model(problems, c):
-    """model of sum_i log trace X_c,i, (A_c,i(G) - c I) X + X (.)^T + I = 0: finite iff every alpha_i < c (mu unused)."""
+def _stabilise_model(problems, c, r=None):
+    """model of sum_i log trace X_c,i, (A_c,i(G) - c I) X + X (.)^T + I = 0: finite iff every alpha_i < c (mu unused);
+    with a pole bound r, plus the pole-magnitude barrier (`jflex.PoleBound`), finite iff also every |lambda| < r."""
+    # (the pole bound's term is `jflex.PoleBound.barrier_term`, written out: r is traced here)
+    terms = (("log_trace", -c),) if r is None else (("log_trace", -c), ("cayley_log_trace", r))
 
     def one(problem, G, _mu):
         factor, ok = _factor_below(problem, G, c)
+        if r is not None:
+            ok = ok & (jnp.max(jnp.abs(factor.lam)) < r)
         # At an infeasible trial point the derivatives are never used (its value is inf: rejected), and the
         # eigen-basis result is taken as it is (no Kronecker fallback there).
-        (b, g, H), = derivatives(problem, G, (("log_trace", -c),), factor=factor, skip_fallback=~ok)
+        parts = derivatives(problem, G, terms, factor=factor, skip_fallback=~ok)
+        b, g, H = (sum(x[i] for x in parts) for i in range(3))
         return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
 
     return sum_models([functools.partial(one, p) for p in problems])
