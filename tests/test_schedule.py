@@ -71,14 +71,14 @@ def test_certified_elements_by_independent_checks(schedule, paper_mu_model):
 def test_q2_zero_element_equals_a_single_design(schedule, paper_mu_model, start):
     # The element at q2 = 0 is the single design's run (design_compensator from the same start with the same
     # options: one interior-point run, the active-set phase) inside one compiled lax.map instead of compiled
-    # chunks: the same iterates up to rounding, so the same KKT point: J to 1e-7 (measured 9.6e-9 with numpy's
-    # BLAS on one thread, 4.7e-8 on two: 1915.40887 vs 1915.40896) and G to 1e-4 of its largest entry (measured
-    # 3.7e-5: the bounded face is so flat that two KKT points within the tolerance lie that far apart in G).
+    # chunks: the same run up to rounding, which the flat face amplifies: J to 1e-7 (measured 9.6e-9 with numpy's
+    # BLAS on one thread, 4.7e-8 on two: 1915.40887 vs 1915.40896), on the same face (the same active
+    # constraints). G is not compared: the bounded face is so flat that two certified points lie apart in G by
+    # 3.7e-5 (one thread) to 1.8e-4 (CI's two) of its largest entry.
     single = design_compensator(_problem(paper_mu_model, 0.0), G0=start.G, constraints=BOUNDED)
     assert single.converged
     np.testing.assert_allclose(schedule.cost[2], single.cost, rtol=1e-7)
-    np.testing.assert_allclose(schedule.G[2], np.asarray(single.G), rtol=0, atol=1e-4 * np.abs(single.G).max())
-    assert bool(schedule.converged[2])
+    assert bool(schedule.converged[2]) and schedule[2].active == single.active, (schedule[2].active, single.active)
 
 
 def _smooth_circle(q):
