@@ -6,6 +6,8 @@ Lyapunov solver and central differences for the derivatives; the identity that t
 an H2 cost; the Moerder-Calise fixed point at an interior minimum.
 """
 
+import functools
+
 import control
 import jax
 import jax.numpy as jnp
@@ -17,25 +19,14 @@ import scipy.optimize
 import jflex
 from jflex.design import ControllerStructure, RESULTS, closed_loop, h2_problem, h2_problem_from_ltr
 from jflex.design.derivatives import cost_derivatives, h2_derivatives, h2_moerder_calise_gain
+from h2_reference import closed_loop as closed_loop_numpy  # the closed loop of K = [[D_K, C_K], [B_K, A_K]], numpy
+from h2_reference import h2_squared
 
 MARGIN = 1e-3
 
 
-def closed_loop_numpy(plant, K, order):
-    """The closed loop (A_cl, B_cl, C_cl, D_cl) of ``plant`` under K = [[D_K, C_K], [B_K, A_K]], in numpy."""
-    A, B1, B2, C1, C2, D11, D12, D21 = (np.asarray(getattr(plant, a)) for a in
-                                        ("A", "B1", "B2", "C1", "C2", "D11", "D12", "D21"))
-    nu, ny = B2.shape[1], C2.shape[0]
-    DK, CK, BK, AK = K[:nu, :ny], K[:nu, ny:], K[nu:, :ny], K[nu:, ny:]
-    Acl = np.block([[A + B2 @ DK @ C2, B2 @ CK], [BK @ C2, AK]])
-    Bcl = np.vstack([B1 + B2 @ DK @ D21, BK @ D21])
-    Ccl = np.hstack([C1 + D12 @ DK @ C2, D12 @ CK])
-    Dcl = D11 + D12 @ DK @ D21
-    return Acl, Bcl, Ccl, Dcl
-
-
 def h2_python_control(plant, K, order):
-    Acl, Bcl, Ccl, Dcl = closed_loop_numpy(plant, K, order)
+    Acl, Bcl, Ccl, Dcl = closed_loop_numpy(plant, K)
     assert np.max(np.abs(Dcl)) == 0.0
     return float(control.system_norm(control.ss(Acl, Bcl, Ccl, Dcl), p=2))
 
@@ -139,7 +130,7 @@ def test_h2_derivatives_against_scipy_differences_and_autodiff(rng):
     J, g, H = h2_derivatives(problem, G)
 
     def J_scipy(Gm):
-        Acl, Bcl, Ccl, _ = closed_loop_numpy(plant, -Gm, 1)
+        Acl, Bcl, Ccl, _ = closed_loop_numpy(plant, -Gm)
         L = scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T)
         return float(np.trace(Ccl @ L @ Ccl.T))
 
@@ -254,7 +245,7 @@ def test_he1_static_design_is_a_certified_minimum(he1, he1_static):
     rng = np.random.default_rng(1)
 
     def J(k):
-        Acl, Bcl, Ccl, _ = closed_loop_numpy(he1, k.reshape(d.K.shape), 0)
+        Acl, Bcl, Ccl, _ = closed_loop_numpy(he1, k.reshape(d.K.shape))
         if np.max(np.linalg.eigvals(Acl).real) >= -MARGIN:
             return 1e6
         L = scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T)
@@ -316,9 +307,7 @@ def test_h2_norm_driven_to_zero_is_a_global_minimum():
     (theta0, ok), = jflex.design.h2_starts(plant, 0, starts=1)
     d = jflex.h2_design(plant, 0)
 
-    def J_scipy(K):
-        Acl, Bcl, Ccl, _ = closed_loop_numpy(plant, K, 0)
-        return float(np.trace(Ccl @ scipy.linalg.solve_continuous_lyapunov(Acl, -Bcl @ Bcl.T) @ Ccl.T))
+    J_scipy = functools.partial(h2_squared, plant)  # scipy's Lyapunov solve on the numpy closed loop
 
     problem = h2_problem(plant, 0)
     J0 = J_scipy(-np.asarray(problem.gain(jnp.asarray(theta0))))

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..control import FastGain, fast_gain
+from ..control import FastGain
 from ..design import (
     KKT_TOLERANCE,
     RESULTS,
@@ -42,6 +42,7 @@ from ..model import ArmParams, arm_model, two_time_scale
 from ..model import paper as _paper
 from ._sweep import (
     check_grid,
+    compensator_start,
     scaled_fast_subsystem,
     sweep,
 )
@@ -176,15 +177,7 @@ def multi_model_design(
                else check_grid("payload_masses", payload_masses, nonnegative=True))
     if payload.shape != q2.shape:
         raise ValueError(f"payload_masses must pair with q2_values: lengths {payload.size} and {q2.size}")
-    if start is not None:
-        start = fast_gain(start, structure)
-        if not start.is_compensator:
-            raise ValueError("multi_model_design needs a compensator start (G and its structure) or None")
-        structure = start.structure
-    if structure is None:
-        structure = CompensatorStructure((1, 3))
-    elif not isinstance(structure, CompensatorStructure):
-        structure = CompensatorStructure(tuple(structure))
+    start, structure = compensator_start(start, structure, "multi_model_design")
     mu_design = two_time_scale(params, 0.0).mu
     problems = []
     for qi, pi in zip(q2, payload):

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..control import SIMULATION_COMPENSATOR, fast_gain
+from ..control import SIMULATION_COMPENSATOR
 from ..design import (
     KKT_TOLERANCE,
     RESULTS,
@@ -50,7 +50,7 @@ from ..design.solvers import BARRIER_DEFAULTS, loop
 from ..linalg import spectral_abscissa
 from ..model import ArmModel, ArmParams, arm_model, fast_subsystem
 from ._sharding import batch_map, stack_pytrees
-from ._sweep import check_grid
+from ._sweep import check_grid, compensator_start
 
 #: The default problem of the schedule: the one the nonlinear 1 ms loop can fly (`SIMULATION_COMPENSATOR`).
 SCHEDULE_RHO = float(SIMULATION_COMPENSATOR["rho"])
@@ -400,15 +400,7 @@ def gain_schedule(
         mode = "map"
     if mode not in ("map", "vmap"):
         raise ValueError(f"mode must be 'map' or 'vmap', got {mode!r}")
-    if start is not None:
-        start = fast_gain(start, structure)
-        if not start.is_compensator:
-            raise ValueError("gain_schedule needs a compensator start (G and its structure)")
-        structure = start.structure
-    elif structure is None:
-        structure = CompensatorStructure(SCHEDULE_OBS_INDICES)
-    elif not isinstance(structure, CompensatorStructure):
-        structure = CompensatorStructure(tuple(structure))
+    start, structure = compensator_start(start, structure, "gain_schedule", SCHEDULE_OBS_INDICES)
     model = arm_model(params)
     if start is not None:
         start.check_plant(fast_subsystem(model, float(q2[0])))

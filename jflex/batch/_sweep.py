@@ -159,6 +159,33 @@ class SweepResult(eqx.Module):
 # --------------------------------------------------------------------------- input checks
 
 
+def compensator_start(start, structure, caller: str, default_obs_indices: tuple[int, ...] = (1, 3)):
+    """The optional compensator start of a batched design and its structure (`gain_schedule`,
+    `multi_model_design`).
+
+    Arguments:
+        start: None, or what `jflex.fast_gain` makes a compensator from (a `jflex.Design`, a compensator
+            `FastGain`, or a gain G with ``structure``).
+        structure: a `CompensatorStructure`, its observability indices, or None.
+        caller: the entry point's name, for the error.
+        default_obs_indices: the structure's indices where neither ``start`` nor ``structure`` gives one.
+
+    Returns:
+        (the start as a compensator `FastGain`, or None; its `CompensatorStructure`).
+
+    Raises:
+        ValueError: a start that is not a compensator.
+    """
+    if start is not None:
+        start = fast_gain(start, structure)
+        if not start.is_compensator:
+            raise ValueError(f"{caller} needs a compensator start (G and its structure) or None")
+        return start, start.structure
+    if structure is None:
+        return None, CompensatorStructure(tuple(default_obs_indices))
+    return None, structure if isinstance(structure, CompensatorStructure) else CompensatorStructure(tuple(structure))
+
+
 def check_grid(name: str, values, *, positive: bool = False, nonnegative: bool = False) -> np.ndarray:
     """A 1-D, non-empty, finite float64 grid, or a ValueError naming what is wrong (eager, before compilation)."""
     arr = np.asarray(values, dtype=np.float64)

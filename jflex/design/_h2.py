@@ -653,23 +653,18 @@ def h2_design(
                 # N N^T = 0 (the disturbance does not enter the loop): J = 0 for every stabilising
                 # controller, so this start is a global minimum.
                 record.update(cost=0.0, iterations=0)
-                best = (0.0, theta, 0.0, reference)
+                best = (0.0, theta, 0.0, reference, 1.0)
             else:
-                mu0 = solver.mu0 * J0
-                st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, theta), theta,
-                                          jnp.asarray(mu0), tuple((k, v) for k, v in solver.options().items()),
-                                          on_chunk=None if trace is None else functools.partial(_record, trace, t0))
-                J = _cost(problems, st.G)
-                feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
+                st, J, feasible = _run(problems, theta, solver, solver.mu0 * J0, constraints,
+                                       on_chunk=None if trace is None else functools.partial(_record, trace, t0))
                 growth = _loop_gain(problems, st.G) / reference
                 record.update(cost=J * scale if feasible else float("inf"), iterations=int(st.iterations),
                               loop_gain_growth=growth)
                 iterations += int(st.iterations)
                 if feasible and np.isfinite(J) and (best is None or J < best[0]):
-                    best = (J, st.G, H2_ZERO * J0, reference)
+                    best = (J, st.G, H2_ZERO * J0, reference, growth)
         runs.append(record)
-        if best is not None and best[0] <= best[2] and _loop_gain(problems, best[1]) <= (
-                UNBOUNDED_GAIN_GROWTH * best[3]):
+        if best is not None and best[0] <= best[2] and best[4] <= UNBOUNDED_GAIN_GROWTH:
             break  # zero to rounding with bounded gains: a global minimum, no further start can do better
     stats = dict(runs=runs, starts=len(runs), tol=float(tol))
     if trace is not None:
@@ -683,21 +678,28 @@ def h2_design(
     # The end point misses the KKT test: a run of ``polish`` from it (the same interior point at the smallest
     # barrier weights), kept if J is not higher than its rounding allows and the residual is lower.
     J = best[0]
-    st = barrier_newton_host(_h2_model_factory(float(margin), max_pole_magnitude), (problems, best[1]), best[1],
-                             jnp.asarray(polish.mu0 * J), tuple((k, v) for k, v in polish.options().items()))
-    J_polished = _cost(problems, st.G)
-    feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
-    stats = dict(stats, polish=dict(iterations=int(st.iterations), cost_before=J * scale,
-                                    cost_after=J_polished * scale, kkt_before=design.kkt))
+    st, J_polished, feasible = _run(problems, best[1], polish, polish.mu0 * J, constraints)
+    record = dict(iterations=int(st.iterations), cost_before=J * scale, cost_after=J_polished * scale,
+                  kkt_before=design.kkt)
     # J's rounding: H2_POLISH_NOISE relative, or the disagreement of the two Lyapunov solvers where larger
     rounding = max(H2_POLISH_NOISE * J, abs(design.cost_check["cost"] - design.cost_check["cost_sign"]) / scale)
-    if not (feasible and J_polished <= J + rounding):
-        return dataclasses.replace(design, stats=dict(design.stats, polish=dict(stats["polish"], kept=False)))
-    polished = _finalise_h2(problems, st.G, constraints, tol, iterations + int(st.iterations), t0, margin,
-                            dict(stats, polish=dict(stats["polish"], kept=True)), zero=best[2], reference=best[3],
-                            scale=scale)
-    return polished if polished.kkt < design.kkt else dataclasses.replace(
-        design, stats=dict(design.stats, polish=dict(stats["polish"], kept=False)))
+    if feasible and J_polished <= J + rounding:
+        polished = _finalise_h2(problems, st.G, constraints, tol, iterations + int(st.iterations), t0, margin,
+                                dict(stats, polish=dict(record, kept=True)), zero=best[2], reference=best[3],
+                                scale=scale)
+        if polished.kkt < design.kkt:
+            return polished
+    return dataclasses.replace(design, stats=dict(design.stats, polish=dict(record, kept=False)))
+
+
+def _run(problems, theta, solver: BarrierNewton, mu0: float, constraints: SpectralConstraints, on_chunk=None):
+    """One `BarrierNewton` run of `h2_design` from theta at the first barrier weight mu0: (final state, J at its
+    end, whether the end point meets the constraints for every plant)."""
+    st = barrier_newton_host(_h2_model_factory(float(constraints.margin), constraints.max_pole_magnitude),
+                             (problems, theta), theta, jnp.asarray(mu0), tuple(solver.options().items()),
+                             on_chunk=on_chunk)
+    feasible = all(bool(constraints.is_feasible(_poles(p, st.G))) for p in problems)
+    return st, _cost(problems, st.G), feasible
 
 
 def _record(trace, t0, began, thetas, ran):
