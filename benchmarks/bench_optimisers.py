@@ -5,15 +5,31 @@ from 5 starts (the given start and 4 perturbations of it) and polishes the best 
 portfolio from the one start; each of the portfolio's runs alone; optax L-BFGS; optax Adam;
 Moerder-Calise), each run start by start through `design_compensator`, against a
 plain scipy reference: BFGS with scipy.linalg.solve_continuous_lyapunov and
-the analytic gradients of eq. (22c) and of the barrier, on the same barrier
-function and mu schedule. Compile time is reported apart from run time (jflex:
-first call on start 0 minus the second call on it). Success = a feasible point
-with relative KKT residual <= 1e-6 (`kkt_residual`, the same measure for every
+the analytic gradients of eq. (22c) and of the barrier, on the same barrier function as
+jflex's barrier-newton (mu log trace X_margin) and jflex's barrier-weight schedule
+(`BarrierNewton`'s mu_factor and mu_final) from mu0 = 1e-2 J0: the schedule of the "at mu0 1e-2 J0"
+rows; jflex's default first weight is 1e-4 J0 (`BarrierNewton().mu0`).
+
+Timing, the same for both sides (issue 26): the whole run is the clock around the call
+(``design_compensator`` with its iterates recorded, or the whole scipy schedule); jflex's compile time
+is its first call on start 0 minus the second call on it. "Time to scipy's J" comes from an iterate
+history on both sides: jflex's recorded iterates (``record_iterates=True``: each compiled chunk's wall
+time spread evenly over its iterations) and scipy's BFGS callback (the time of every iteration); J is
+evaluated afterwards, outside the timed runs. The target is the reference's final J from the same
+start; the reference's own time to it comes from its history too. Both the ratio to that value and the
+whole-run ratio are printed, side by side.
+
+How this differs from benchmarks/bench_compleib.py, whose reference is the script a user would write:
+there scipy runs plain BFGS on J (inf outside the margin, no barrier, no schedule) from K = 0 where it
+stabilises, and both sides are timed only by the clock around the whole call (no time to a value).
+Here the reference is a barrier method with jflex's barrier and schedule, from jflex's stabilised starts.
+
+Success = a feasible point with relative KKT residual <= 1e-6 (`kkt_residual`, the same measure for every
 method); every final point also gets the Moerder-Calise fixed-point test.
 
-    python benchmarks/bench_optimisers.py [--starts 16] [--obs 2,2] [--quick]
+    python benchmarks/bench_optimisers.py [--starts 16] [--obs 2,2] [--quick] [--methods SUBSTR] [--out DIR]
 
-Writes benchmarks/results/bench_optimisers.{csv,md}, bench_optimisers_per_start.csv (the cost
+Writes DIR/bench_optimisers.{csv,md} (DIR: benchmarks/results), bench_optimisers_per_start.csv (the cost
 reached from every start: the multistart table) and bench_optimisers_costs.png; caches the
 starts in optimiser_starts_<obs>.npz.
 """
@@ -31,6 +47,7 @@ import scipy.optimize
 
 import jflex
 from jflex.design import (
+    BarrierNewton,
     closed_loop,
     design_compensator,
     full_state_design,
@@ -41,7 +58,7 @@ from jflex.design import (
     stabilising_start,
 )
 from jflex.design.solvers import moerder_calise_fixed_point_test
-from jflex.batch import fingerprint
+from jflex.batch import atomic_write, fingerprint
 from jflex.report import write_csv
 
 MARGIN = 0.01
@@ -71,16 +88,27 @@ def make_starts(problem, n, seed=0, cache=None):
     print(f"{len(starts)} starts (default start stabilised={ok}) in {time.perf_counter() - t:.1f} s", flush=True)
     if cache:
         os.makedirs(os.path.dirname(cache), exist_ok=True)
-        np.savez(cache, starts=starts, seed=seed, problem=key)
+        with atomic_write(cache, "wb") as f:
+            np.savez(f, starts=starts, seed=seed, problem=key)
     return starts
 
 
-def scipy_reference(problem, G0, mu0=1e-2, mu_factor=0.2, mu_final=1e-10, maxiter=200):
-    """scipy BFGS on J + mu log trace X_margin (scipy Lyapunov solves, analytic gradients), same mu schedule.
+REFERENCE_MU0 = 1e-2  # relative to J at the start: the "at mu0 1e-2 J0" rows' schedule
+
+
+def scipy_reference(problem, G0, mu0=REFERENCE_MU0, mu_factor=None, mu_final=None, maxiter=200):
+    """scipy BFGS on J + mu log trace X_margin (scipy Lyapunov solves, analytic gradients), jflex's mu schedule.
+
+    mu_factor and mu_final default to `BarrierNewton`'s. Returns (G, iterations, history): history holds
+    (seconds since the call began, G) after every BFGS iteration (scipy's callback), as jflex's recorded
+    iterates do.
 
     (L-BFGS-B was tried first: its first trial step leaves the feasible set and its line search does not
     recover from the 1e30 returned there, so every stage ended after one iteration at the start cost.)
     """
+    mu_factor = BarrierNewton().mu_factor if mu_factor is None else mu_factor
+    mu_final = BarrierNewton().mu_final if mu_final is None else mu_final
+    t0 = time.perf_counter()
     At, Bt, Ct, Q, R, X0 = (np.asarray(m) for m in (problem.A_aug, problem.B_aug, problem.C_aug, problem.Q,
                                                     problem.R, problem.X0))
     n = At.shape[0]
@@ -107,14 +135,21 @@ def scipy_reference(problem, G0, mu0=1e-2, mu_factor=0.2, mu_final=1e-10, maxite
     x = (G0 / scale).ravel()  # x * scale is exactly G0
     mu = mu0 * phi(x, 0.0)[0]
     iterations = 0
+    history = []
+
+    def callback(xk):  # the time of every iteration; J is evaluated afterwards
+        history.append((time.perf_counter() - t0, (np.array(xk) * scale.ravel()).reshape(G0.shape)))
+
     while True:
-        r = scipy.optimize.minimize(phi, x, args=(mu,), jac=True, method="BFGS",
+        r = scipy.optimize.minimize(phi, x, args=(mu,), jac=True, method="BFGS", callback=callback,
                                     options=dict(maxiter=maxiter, gtol=1e-12))
         x, iterations = r.x, iterations + r.nit
         if mu * mu_factor < mu_final * abs(r.fun):
             break
         mu *= mu_factor
-    return (x * scale.ravel()).reshape(G0.shape), iterations
+    G = (x * scale.ravel()).reshape(G0.shape)
+    history.append((time.perf_counter() - t0, G))  # the end point (also when no iteration was taken)
+    return G, iterations, history
 
 
 def assess(problem, G):
@@ -145,7 +180,8 @@ def plot_costs(path, per_start, methods):
     ax.set_title("Optimisers from the same stabilising starts (one dot per start)")
     ax.grid(True, axis="x", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=120)
     plt.close(fig)
 
 
@@ -163,28 +199,33 @@ def run_methods(problem, starts, methods, *, scipy_maxiter, label="paper"):
     reference = []
     for i, G0 in enumerate(starts):
         t = time.perf_counter()
-        G, it = scipy_reference(problem, G0, maxiter=scipy_maxiter)
+        G, it, history = scipy_reference(problem, G0, maxiter=scipy_maxiter)
         run_s = time.perf_counter() - t
         J, kkt, ok, mc = assess(problem, G)
+        # its own time to its final J, from its history (the same measure as jflex's below)
+        reach = time_to_cost(problem, history, J) if np.isfinite(J) else float("nan")
         reference.append(dict(problem=label, method="scipy BFGS (reference)", start=i, cost=J, kkt=kkt, success=ok,
                               mc_fixed_point=mc, run_s=run_s, iterations=it, compile_s=0.0,
-                              t_to_scipy_cost=run_s, recorded=True))
+                              t_to_scipy_cost=reach, recorded=True))
         print(reference[-1], flush=True)
     for name, (method, kw) in methods.items():
-        # First call on start 0 compiles; the second call on the same start is the run time.
+        # First call on start 0 compiles; the second call on the same start is the run time. Both sides are
+        # timed by the clock around the call.
         record = method == "barrier-newton"  # the methods that can keep their iterates
         t = time.perf_counter()
-        design_compensator(problem, method, starts[0], **kw)
+        design_compensator(problem, method, starts[0], record_iterates=record, **kw)
         first = time.perf_counter() - t
         for i, G0 in enumerate(starts):
+            t = time.perf_counter()
             d = design_compensator(problem, method, G0, record_iterates=record, **kw)
+            run_s = time.perf_counter() - t
             if i == 0:
-                compile_s = max(first - d.wall_time_s, 0.0)
+                compile_s = max(first - run_s, 0.0)
             J, kkt, ok, mc = assess(problem, d.G)
             reach = (time_to_cost(problem, d.history["iterates"], reference[i]["cost"]) if record
                      else float("nan"))
             per_start.append(dict(problem=label, method=f"jflex {name}", start=i, cost=J, kkt=kkt, success=ok,
-                                  mc_fixed_point=mc, run_s=d.wall_time_s, iterations=d.iterations,
+                                  mc_fixed_point=mc, run_s=run_s, iterations=d.iterations,
                                   compile_s=compile_s, t_to_scipy_cost=reach, recorded=record))
             print(per_start[-1], flush=True)
     return per_start + reference
@@ -199,7 +240,9 @@ def summarise(per_start):
         rs = [r for r in per_start if r["method"] == m]
         costs = np.array([r["cost"] for r in rs])
         reach = np.array([r["t_to_scipy_cost"] for r in rs])
-        speed = np.array([ref[(r["problem"], r["start"])]["run_s"] / r["t_to_scipy_cost"] for r in rs])
+        # both times from an iterate history, to the same value: the reference's final J from that start
+        speed = np.array([ref[(r["problem"], r["start"])]["t_to_scipy_cost"] / r["t_to_scipy_cost"] for r in rs])
+        whole = np.array([ref[(r["problem"], r["start"])]["run_s"] / r["run_s"] for r in rs])
         reached = np.isfinite(reach)
         rows.append(dict(
             method=m, starts=len(rs), compile_s=rs[0]["compile_s"], recorded=rs[0]["recorded"],
@@ -213,6 +256,7 @@ def summarise(per_start):
             reached_scipy_cost=float(np.mean(reached)),
             t_to_scipy_cost_median=float(np.median(reach[reached])) if reached.any() else float("nan"),
             speedup_to_scipy_cost_median=float(np.median(speed[reached])) if reached.any() else float("nan"),
+            speedup_whole_run_median=float(np.median(whole)),
         ))
     return rows
 
@@ -220,22 +264,25 @@ def summarise(per_start):
 def write_optimiser_tables(out, stem, per_start, rows, caption):
     write_csv(os.path.join(out, f"{stem}_per_start.csv"), per_start)
     write_csv(os.path.join(out, f"{stem}.csv"), rows)
-    t_ref = rows[-1]["run_s_median"]
     lines = [caption, "",
-             "| method | compile (s) | run per start, median (s) | speed-up vs scipy (whole run) | iterations (mean) "
+             "| method | compile (s) | run per start, median (s) | iterations (mean) "
              "| best J | median J | best KKT | success | J <= scipy | reaches scipy's J | time to scipy's J, median (s) "
-             "| speed-up to scipy's J, median | MC fixed point |",
+             "| speed-up to scipy's J, median | speed-up, whole run, median | MC fixed point |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         reach = "-" if np.isnan(r["t_to_scipy_cost_median"]) else f"{r['t_to_scipy_cost_median']:.3g}"
         speed = "-" if np.isnan(r["speedup_to_scipy_cost_median"]) else f"{r['speedup_to_scipy_cost_median']:.1f}x"
         share = f"{r['reached_scipy_cost']:.0%}" if r["recorded"] else "-"
         lines.append(f"| {r['method']} | {r['compile_s']:.1f} | {r['run_s_median']:.2f} | "
-                     f"{t_ref / r['run_s_median']:.2f}x | {r['iterations_mean']:.0f} | {r['cost_best']:.6g} | "
+                     f"{r['iterations_mean']:.0f} | {r['cost_best']:.6g} | "
                      f"{r['cost_median']:.6g} | {r['kkt_best']:.1e} | {r['success_rate']:.0%} | "
-                     f"{r['at_most_scipy_cost']:.0%} | {share} | {reach} | {speed} | {r['mc_fixed_point_rate']:.0%} |")
+                     f"{r['at_most_scipy_cost']:.0%} | {share} | {reach} | {speed} | "
+                     f"{r['speedup_whole_run_median']:.2f}x | {r['mc_fixed_point_rate']:.0%} |")
+    default = rows[0]
+    lines += ["", f"Headline ({default['method']}): {default['speedup_to_scipy_cost_median']:.1f}x to scipy's J, "
+              f"{default['speedup_whole_run_median']:.2f}x over the whole run (medians over the starts)."]
     text = "\n".join(lines) + "\n"
-    with open(os.path.join(out, f"{stem}.md"), "w") as f:
+    with atomic_write(os.path.join(out, f"{stem}.md")) as f:
         f.write(text)
     print(text)
 
@@ -258,7 +305,9 @@ CAPTION_NOTES = ("Success: feasible with relative KKT residual <= 1e-6. J <= sci
                  "ends at most at the reference's cost from the same start. Time to scipy's J: wall time (from the "
                  "call, compile excluded) until the method's iterate first has J at most the reference's final J "
                  "from the same start (barrier-newton methods record their iterates; J evaluated afterwards); "
-                 "speed-up to scipy's J: the reference's whole run time over that time. MC fixed point: one "
+                 "speed-up to scipy's J: the reference's own time to its final J (from its BFGS callback history) over "
+                 "that time; speed-up, whole run: the reference's whole run over the method's (clock around each call), "
+                 "per start. MC fixed point: one "
                  "Moerder-Calise step from the final point moves J by < 1e-6 relative.")
 
 
@@ -269,9 +318,11 @@ def main():
     ap.add_argument("--random", type=int, default=0, help="also run N seeded random fast subsystems (issue 4)")
     ap.add_argument("--skip-paper", action="store_true", help="only the random subsystems")
     ap.add_argument("--quick", action="store_true", help="small iteration budgets (smoke run)")
+    ap.add_argument("--methods", default="", help="only the jflex methods whose label contains this string")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     args = ap.parse_args()
     obs = tuple(int(c) for c in args.obs.split(","))
-    out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+    out = args.out
     os.makedirs(out, exist_ok=True)
     q = args.quick
     newton = dict(max_iterations=200, max_inner=20) if q else dict(max_iterations=1500, max_inner=60)
@@ -289,6 +340,7 @@ def main():
         "adam": ("adam", dict(steps_per_stage=50 if q else 500)),
         "moerder-calise": ("moerder-calise", dict(max_iterations=50 if q else 500)),
     }
+    methods = {k: v for k, v in methods.items() if args.methods in k}
     scipy_maxiter = 50 if q else 200
     if not args.skip_paper:
         s = jflex.paper_fast_subsystem()

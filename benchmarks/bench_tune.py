@@ -41,6 +41,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jflex  # noqa: E402
+from jflex.batch import atomic_write  # noqa: E402
 from jflex.report import scipy_loop_simulation, write_csv  # noqa: E402
 from jflex.tuning import (  # noqa: E402
     CostSettings,
@@ -162,7 +163,7 @@ def main(argv=None):
     lines += [f"| {r['case']} | {r['compile_s']} | {r['run_s']} | {r['temp_MB']} | {r['note']} |" for r in rows]
     lines += ["", f"|dJ/dG| = {float(jnp.linalg.norm(grad)):.3e}; |dF/d delta| (16 scenarios) = "
               f"{float(jnp.linalg.norm(g16)):.3e}.", ""]
-    with open(os.path.join(args.out, "bench_tune.md"), "w") as f:
+    with atomic_write(os.path.join(args.out, "bench_tune.md")) as f:
         f.write("\n".join(lines))
     print("\n".join(lines))
 

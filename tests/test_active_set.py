@@ -185,7 +185,10 @@ def test_bounded_design_reaches_a_kkt_point(paper_problem, bounded_design):
     assert phase["kept"] and phase["cost_after"] < phase["cost_before"]
     k = kkt_residual(paper_problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND)
     assert k["kkt"] <= 1e-6 and d.kkt <= 1e-6
-    assert set(k["active"]) == set(BOTH) and min(k["multipliers"].values()) > 0
+    # Active: the margin and the bound, the bound held on the fastest pair (its eigenvalue's condition number
+    # is above DEFECTIVE_CONDITION: the pair's product |lambda_1 lambda_2| <= R^2, the same set as
+    # |lambda| <= R for a conjugate pair); both multipliers positive.
+    assert set(k["active"]) == {"margin", "fast_pair_product"} and min(k["multipliers"].values()) > 0
     ev = np.linalg.eigvals(np.asarray(closed_loop(paper_problem, d.G)))
     assert -MARGIN - 1e-9 <= ev.real.max() <= -MARGIN * (1 - 1e-9)
     assert BOUND * (1 - 1e-9) <= np.abs(ev).max() <= BOUND * (1 + 1e-9)
@@ -219,7 +222,8 @@ def test_bounded_kkt_point_is_a_local_minimum_on_the_face(default_designs, obs, 
 def test_face_newton_stops_at_once_at_its_own_end_point(paper_problem, bounded_design):
     # Restarted from the KKT point it found, the method is already stationary (no iteration) and the
     # multipliers agree with those of kkt_residual (least squares there, the same stationarity system).
-    r = face_newton(paper_problem, bounded_design.G, margin=MARGIN, max_pole_magnitude=BOUND)
+    r = face_newton(paper_problem, bounded_design.G, margin=MARGIN, max_pole_magnitude=BOUND,
+                    active=tuple(bounded_design.multipliers))
     assert r.converged and r.iterations == 0 and r.stationarity <= 1e-7
     for name, nu in bounded_design.multipliers.items():
         assert r.multipliers[name] == pytest.approx(nu, rel=1e-4)
@@ -268,13 +272,14 @@ def test_moerder_calise_respects_the_pole_bound(paper_problem, start):
 def test_bounded_design_13_reaches_a_kkt_point_on_the_pair_face(bounded_design_13):
     # The printed structure (1, 3) with the bound: the margin's eigenvalue pair is about to coalesce at the
     # end (the single-eigenvalue face stalls there); the phase's last round holds the pair's cluster
-    # constraints and the bound, with non-negative multipliers. The same independent checks as for (2, 2):
+    # constraints and the bound's, with non-negative multipliers. The same independent checks as for (2, 2):
     # kkt_residual (autodiff) <= 1e-6, feasibility by numpy, J by scipy (no Moerder-Calise fixed-point
     # claim: on the active constraints its step is blocked by construction).
     problem, d = bounded_design_13
     assert d.converged, d.message
     last = d.history["active_set"]["rounds"][-1]
-    assert set(PAIR_CONSTRAINTS) <= set(last["active"]) and "pole_magnitude" in last["active"]
+    # (the bound on the fastest pair too: its eigenvalue's condition number, about 2.7e3, is above DEFECTIVE_CONDITION)
+    assert set(PAIR_CONSTRAINTS) <= set(last["active"]) and "fast_pair_product" in last["active"]
     assert min(last["multipliers"].values()) >= 0 and last["stationarity"] <= 1e-7
     assert kkt_residual(problem, d.G, margin=MARGIN, max_pole_magnitude=BOUND)["kkt"] <= 1e-6
     ev = np.linalg.eigvals(np.asarray(closed_loop(problem, d.G)))

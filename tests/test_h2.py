@@ -20,7 +20,7 @@ import jflex
 from jflex.design import ControllerStructure, RESULTS, closed_loop, h2_problem, h2_problem_from_ltr
 from jflex.design.derivatives import cost_derivatives, h2_derivatives, h2_moerder_calise_gain
 from h2_reference import closed_loop as closed_loop_numpy  # the closed loop of K = [[D_K, C_K], [B_K, A_K]], numpy
-from h2_reference import h2_squared
+from h2_reference import h2_squared, independent_kkt
 
 MARGIN = 1e-3
 
@@ -233,7 +233,9 @@ def test_feedthrough_constraint_is_built_in_or_refused(rng):
 def test_he1_static_design_is_a_certified_minimum(he1, he1_static):
     d = he1_static
     assert d.converged and d.result == RESULTS.successful, d.message
-    assert d.kkt <= 1e-6
+    # The certificate recomputed independently (scipy's Lyapunov solves and eigenvectors, tests/h2_reference.py),
+    # not the design's own kkt: a relative KKT residual within the 1e-6 tolerance.
+    assert independent_kkt(he1, d.K, np.asarray(d.structure.free), d.margin)["kkt"] <= 1e-6
     # The README's number (pinned: recomputed by python-control below and a local minimum for scipy).
     assert d.h2_norm == pytest.approx(0.0953640, rel=1e-5)
     assert d.spectral_abscissa <= -MARGIN

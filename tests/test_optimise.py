@@ -82,10 +82,18 @@ def test_reported_cost_matches_scipy(paper_problem, default_design):
 
 
 def test_converged_flag_is_honest(default_design):
-    # The message says whether the run converged.
+    # The message says whether the run converged, and the flag agrees with the KKT residual computed by scipy
+    # alone (tests/test_pins_design.py `independent_kkt`, margin counted active within 1e-2 of it): after 150
+    # iterations the point is far from stationary (measured 1.1e-2 by scipy, 2.2e-2 by jflex's certificate),
+    # so converged must be False; the same J by scipy to 1e-8 (the same problem).
+    from test_pins_design import independent_kkt
+
     d = default_design
     assert ("NOT converged" in d.message) == (not d.converged)
     assert np.isfinite(d.kkt) and d.iterations > 0
+    kkt, J, _, _ = independent_kkt((2, 2), d.N, d.P_w, active_rtol=1e-2)
+    assert abs(J - d.cost) <= 1e-8 * J, (J, d.cost)
+    assert d.converged == (kkt <= 1e-6) and not d.converged, (kkt, d.message)
 
 
 def test_kkt_residual_without_active_constraint_is_relative_stationarity(paper_problem, start):
@@ -150,9 +158,18 @@ def test_rho1_design_reaches_kkt_and_matches_moerder_calise(rho1_problem, rho1_d
     # (abscissa -0.010007, multiplier 0.29, plain stationarity 1.8e-5), the full Moerder-Calise step
     # moves G by 6.8 % and destabilises the loop (abscissa +0.29), so the safeguarded step is blocked by
     # the constraint and an unchanged J is no evidence of stationarity.
+    #
+    # The KKT residual is checked by scipy alone, not by the certificate's own number (tests/test_pins_design.py
+    # `independent_kkt` at rho = 1: scipy's Lyapunov solves and eigenvectors; the margin counted active within
+    # 1e-3 of it, since the end point sits 6.8e-4 of the margin inside): measured 8.4e-9 (the certificate:
+    # 1.1e-9), with the margin's multiplier positive; and the same J by scipy to 1e-8 (measured 5e-9).
+    from test_pins_design import independent_kkt
+
     d = rho1_design
     assert d.converged, d.message
-    assert d.kkt <= 1e-6
+    kkt, J, nu, active = independent_kkt((2, 2), d.N, d.P_w, active_rtol=1e-3, rho=1.0)
+    assert abs(J - d.cost) <= 1e-8 * J, (J, d.cost)
+    assert kkt <= 1e-6 and active == ["margin"] and nu[0] > 0, (kkt, nu, active)
     assert d.spectral_abscissa <= -MARGIN * (1 - 1e-9)
     _, _, history = moerder_calise(rho1_problem, start, margin=MARGIN, max_iterations=3000)
     assert abs(history[-1] - d.cost) / d.cost < 1e-4

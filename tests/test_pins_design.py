@@ -15,6 +15,7 @@ eigenvalues of that closed loop.
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.optimize
 
 import jflex
 
@@ -25,11 +26,15 @@ RHO = 1e-6
 LQR_Q = np.diag([0.0, 0.0, 0.0, 0.0, 0.015, 0.0, 0.005, 0.0005])
 LQR_R = np.eye(2)
 
-#: J of today's default bounded designs (README table 18.111 and 18.193; to five digits from the
-#: default call, measured 18.1112043 and 18.1928535) in CI's process: numpy's BLAS on two threads. With one
-#: BLAS thread the (2, 2) call ends at another certified point of the same flat valley, J 18.1265713 (KKT
-#: 7.7e-9; docs/compensator.md), which this pin would flag: it pins the README's run, not the valley.
-BOUNDED_J = {(2, 2): 18.1112, (1, 3): 18.1929}
+#: J of today's default bounded designs (README table 18.127 and 18.193), measured from the default call on
+#: one and on two BLAS threads (CI's process has two): (2, 2) 18.1265720 and 18.1265719, 4e-9 apart, so it is
+#: checked to 1e-6 relative (issue 26's "same J"); (1, 3) 18.1928534 and 18.1927740, two certified points of
+#: the pair's face (the margin pair about to coalesce) 4.4e-6 apart, so it is checked to 1e-5 about their
+#: middle. Both are the points of the pair's constraints (`jflex.design.constraints.DEFECTIVE_CONDITION`):
+#: the single-eigenvalue face of the fastest pole, which the phase held before, ended at 18.1112 or 18.1266
+#: depending on rounding (8.5e-4 apart, docs/compensator.md), which these pins flag.
+BOUNDED_J = {(2, 2): 18.1265720, (1, 3): 18.1928137}
+BOUNDED_J_RTOL = {(2, 2): 1e-6, (1, 3): 1e-5}
 #: J of `jflex reproduce`'s margin-only designs (README table). The margin-only problem has no
 #: minimiser in the valleys found (README): the end point depends on rounding (the default call in a
 #: fresh process measured 14.3513 and 15.2756), so the pin is an upper bound, today's value + 1 %.
@@ -93,6 +98,83 @@ def independent_loop(obs_indices, N, P_w):
     return A_cl, float(np.trace(S @ X0)), float(residual)
 
 
+def independent_gradient(obs_indices, N, P_w, rho=RHO):
+    """(J, dJ/dG, A_cl) at G = [N P_w] by scipy, from N and P_w alone (the closed loop and cost of
+    `independent_loop`, at the LTR weight ``rho``): dJ/dG = 2 rho G Z L Z^T - (2 S L)[w rows] Z^T with Z = diag(C, H0) (u_p = -G Z x~),
+    S and L from scipy's Lyapunov solves A_cl^T S + S A_cl + Q~ = 0, A_cl L + L A_cl^T + X0~ = 0."""
+    A, B, C = paper_plant()
+    K = full_state_gain(A, B)
+    H0, P0 = structure_matrices(obs_indices)
+    n, p = A.shape[0], sum(obs_indices)
+    G = np.hstack([np.asarray(N), np.asarray(P_w)])
+    A_cl = np.block([[A, -B @ H0], [-np.asarray(N) @ C, P0 - np.asarray(P_w) @ H0]])
+    Z = scipy.linalg.block_diag(C, H0)
+    y1 = np.hstack([K, -H0])
+    Qt = y1.T @ y1 + rho * Z.T @ G.T @ G @ Z
+    X0 = scipy.linalg.block_diag(B @ B.T, np.zeros((p, p)))
+    S = scipy.linalg.solve_continuous_lyapunov(A_cl.T, -Qt)
+    L = scipy.linalg.solve_continuous_lyapunov(A_cl, -X0)
+    return float(np.trace(S @ X0)), 2 * rho * G @ Z @ L @ Z.T - (2 * S @ L)[n:, :] @ Z.T, A_cl
+
+
+def independent_kkt(obs_indices, N, P_w, bound=None, active_rtol=1e-6, rho=RHO):
+    """The relative KKT residual of G = [N P_w] for min J s.t. alpha(A_cl) <= -margin (and |lambda| <= bound),
+    by scipy and numpy alone, in the certificate's measure: the larger of max_ij |G_ij (dJ/dG + sum_k nu_k
+    dc_k/dG)_ij| / J and the complementarity max_k nu_k |c_k| / J, nu >= 0 by non-negative least squares
+    (jflex's `kkt_residual` is not called).
+
+    dJ/dG from `independent_gradient`; the constraint gradients from scipy's left and right eigenvectors
+    (d lambda / dG = -conj(u_w) (Z v)^T / (u^H v), u_w the compensator rows of the left eigenvector) of every
+    eigenvalue within ``active_rtol`` of the margin (d Re lambda) or of the bound (d |lambda|), one per
+    conjugate pair.
+
+    Returns:
+        (kkt, J, multipliers, active constraint names).
+    """
+    J, gJ, A_cl = independent_gradient(obs_indices, N, P_w, rho)
+    G = np.hstack([np.asarray(N), np.asarray(P_w)])
+    n = A_cl.shape[0] - sum(obs_indices)
+    Z = scipy.linalg.block_diag(paper_plant()[2], structure_matrices(obs_indices)[0])
+    lam, U, V = scipy.linalg.eig(A_cl, left=True, right=True)
+    gradients, names, gaps = [], [], []
+    for i in np.flatnonzero(lam.imag >= 0):
+        u, v = U[:, i], V[:, i]
+        dlam = -np.outer(np.conj(u[n:]), Z @ v) / (np.conj(u) @ v)
+        if abs(lam[i].real + MARGIN) <= active_rtol * MARGIN:
+            gradients.append(np.real(dlam))
+            names.append("margin")
+            gaps.append(abs(lam[i].real + MARGIN))
+        if bound is not None and abs(abs(lam[i]) - bound) <= active_rtol * bound:
+            gradients.append(np.real(np.conj(lam[i]) * dlam) / abs(lam[i]))
+            names.append("bound")
+            gaps.append(abs(abs(lam[i]) - bound))
+    b = G.ravel() * gJ.ravel()
+    nu = np.zeros(0)
+    if gradients:
+        M = np.column_stack([G.ravel() * c.ravel() for c in gradients])
+        nu = scipy.optimize.nnls(M, -b)[0]
+        b = b + M @ nu
+    return float(max(np.max(np.abs(b)), np.max(nu * np.array(gaps), initial=0.0)) / J), J, nu, names
+
+
+def test_independent_gradient_is_the_derivative_of_J(start):
+    """`independent_gradient` is dJ/dG of `independent_loop`'s J: central differences (step 1e-5 of the entry,
+    the step of least error: 8e-5 at 1e-4, 3e-5 at 1e-7) at a stabilising gain (conftest's ``start``:
+    `jflex.stabilising_start` of the (2, 2) problem, J 3400) agree with |G_ij| dJ/dG_ij to 2e-6 of J for every entry (twice the measured
+    1.06e-6). A wrong sign, factor or block of the formula is off by the entry's whole share
+    |G_ij dJ/dG_ij| / J, 1.3e-4 to 11 here."""
+    G = np.asarray(start)
+    r = paper_plant()[2].shape[0]
+    J, gJ, _ = independent_gradient((2, 2), G[:, :r], G[:, r:])
+    h = 1e-5
+    for idx in np.ndindex(G.shape):
+        E = np.zeros_like(G)
+        E[idx] = h * abs(G[idx])
+        Jp = independent_loop((2, 2), (G + E)[:, :r], (G + E)[:, r:])[1]
+        Jm = independent_loop((2, 2), (G - E)[:, :r], (G - E)[:, r:])[1]
+        assert abs((Jp - Jm) / (2 * h) - abs(G[idx]) * gJ[idx]) <= 2e-6 * J, idx
+
+
 def test_independent_full_state_gain_is_the_problems():
     # The K* of the LTR target built here (scipy CARE) equals the one jflex puts in the problem, to 1e-9
     # relative: the scipy recomputations below weigh the same y1 = K* x - H0 w as the design did.
@@ -104,7 +186,8 @@ def test_independent_full_state_gain_is_the_problems():
 
 @pytest.mark.parametrize("obs", STRUCTURES, ids=IDS)
 def test_default_bounded_design_J(default_designs, obs):
-    """J of the default bounded design: 18.1112 for (2, 2), 18.1929 for (1, 3), within 1e-4 relative.
+    """J of the default bounded design: 18.1265720 for (2, 2) within 1e-6 relative, 18.1928137 for (1, 3)
+    within 1e-5 (`BOUNDED_J`).
 
     J by scipy from the returned gains (module docstring); the design's own reported cost must agree
     with it to 1e-8 (the NOTES.md trap: a cost that an independent solve does not confirm).
@@ -112,21 +195,26 @@ def test_default_bounded_design_J(default_designs, obs):
     d = default_designs[obs, BOUND]
     _, J, residual = independent_loop(obs, d.N, d.P_w)
     assert residual < 1e-10, residual
-    assert abs(J - BOUNDED_J[obs]) <= 1e-4 * BOUNDED_J[obs], J
+    assert abs(J - BOUNDED_J[obs]) <= BOUNDED_J_RTOL[obs] * BOUNDED_J[obs], J
     assert abs(d.cost - J) <= 1e-8 * J, (d.cost, J)
 
 
 @pytest.mark.parametrize("obs", STRUCTURES, ids=IDS)
 def test_default_bounded_design_is_a_feasible_kkt_point(default_designs, obs):
-    """The default bounded design is converged: KKT residual <= 1e-6 (the issue's tolerance; measured
-    1.1e-7 for (2, 2) and 6.7e-8 for (1, 3)), feasible by numpy's eigenvalues of the independently built
+    """The default bounded design is converged: KKT residual <= 1e-6 (the issue's tolerance) by
+    `independent_kkt` (scipy and numpy only; measured 5.1e-9 at the one-thread (2, 2) point and 7.3e-8 for
+    (1, 3), where jflex's own certificate says 7.7e-9 and 6.7e-8), with the margin and the bound the active
+    constraints and both multipliers positive; feasible by numpy's eigenvalues of the independently built
     closed loop (spectral abscissa <= -0.01, every |lambda| <= 1000, to 1e-9 relative: the design sits
     1e-10 inside), and both constraints active there (within 1e-6 relative: the README's minimiser on the
     margin and on the bound, with J above the margin-only end points)."""
     d = default_designs[obs, BOUND]
     assert d.converged, d.message
-    kkt = jflex.kkt_residual(default_designs.problem(obs), d.G, margin=MARGIN, max_pole_magnitude=BOUND)
-    assert kkt["kkt"] <= 1e-6, kkt
+    kkt, _, nu, active = independent_kkt(obs, d.N, d.P_w, bound=BOUND)
+    assert kkt <= 1e-6, (kkt, nu, active)
+    assert set(active) == {"bound", "margin"}, active
+    for name in ("bound", "margin"):  # the multiplier of each constraint (a coalesced pair may list it twice)
+        assert sum(m for m, a in zip(nu, active) if a == name) > 0, (nu, active)
     A_cl, _, _ = independent_loop(obs, d.N, d.P_w)
     ev = np.linalg.eigvals(A_cl)
     alpha, radius = ev.real.max(), np.abs(ev).max()
@@ -179,6 +267,7 @@ def test_default_margin_only_design(default_designs, obs):
     assert abs(d.cost - J) <= 1e-8 * J, (d.cost, J)
     assert np.linalg.eigvals(A_cl).real.max() <= -MARGIN * (1 - 1e-9)
     assert d.converged is False
+    assert independent_kkt(obs, d.N, d.P_w)[0] > 1e-6  # not a KKT point by scipy either (measured 4.0e-3, (2, 2))
     kkt = jflex.kkt_residual(default_designs.problem(obs), d.G, margin=MARGIN)["kkt"]
     assert kkt > 1e-6
     assert "NOT converged" in d.message and f"relative KKT residual {kkt:.2e}" in d.message, d.message

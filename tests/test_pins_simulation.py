@@ -61,7 +61,8 @@ def elastic_energy(model, result):
 def test_energy_ratio_and_joint_rms_pinned(paper_mu_model, paper_mu_runs, name):
     """Elastic energy ratio and joint RMS errors at the README's printed precision, each recomputed from
     the trajectory with numpy (the energy at the samples t = 4 s and t = 8 s; the RMS of q - q_d over all
-    samples) and equal to `jflex.simulation_metrics`' to 1e-9 relative."""
+    samples) and equal to `jflex.simulation_metrics`' to 1e-12 relative (the same numbers by another
+    path: measured 1e-16 for the ratio and 0 for the RMS; 1e-12 leaves room for another summation order)."""
     result, metrics = paper_mu_runs[name]
     assert metrics["success"]
     ts = np.asarray(result.ts)
@@ -69,10 +70,10 @@ def test_energy_ratio_and_joint_rms_pinned(paper_mu_model, paper_mu_runs, name):
     assert abs(ts[i_T] - 4.0) < 1e-9 and abs(ts[-1] - 8.0) < 1e-9
     e = elastic_energy(paper_mu_model, result)
     ratio = e[-1] / e[i_T]
-    assert ratio == pytest.approx(metrics["elastic_energy_ratio"], rel=1e-9)
+    assert ratio == pytest.approx(metrics["elastic_energy_ratio"], rel=1e-12)
     assert_printed(ratio, README[name]["ratio"])
     rms = np.degrees(np.sqrt(np.mean((np.asarray(result.q) - np.asarray(result.q_d)) ** 2, axis=0)))
-    np.testing.assert_allclose(rms, metrics["joint_rms_error_deg"], rtol=1e-9)
+    np.testing.assert_allclose(rms, metrics["joint_rms_error_deg"], rtol=1e-12)
     for value, printed in zip(rms, README[name]["joints"]):
         assert_printed(value, printed)
 
@@ -83,12 +84,12 @@ def test_least_flexible_damping_pinned(paper_mu_loops, name):
     0.026). Independently of the participation-factor selection of the flexible modes: the least damping
     ratio -Re(lambda) / |lambda| over all eigenvalues of the loop (numpy) is the same number, i.e. the
     least damped mode of each loop is a flexible one (the joints' slow modes have damping 1, the
-    compensator's are better damped)."""
+    compensator's are better damped). The two agree to 1e-12 relative (the same eigenvalue: measured 2.2e-16)."""
     loop = paper_mu_loops[name]
     least = float(np.min(loop.flexible_damping))
     ev = np.linalg.eigvals(np.asarray(loop.A_closed))
     zeta = -ev.real / np.abs(ev)
-    assert float(np.min(zeta)) == pytest.approx(least, rel=1e-6)
+    assert float(np.min(zeta)) == pytest.approx(least, rel=1e-12)
     assert_printed(least, README[name]["damping"])
 
 
@@ -96,7 +97,8 @@ def test_slow_loop_damping_from_an_independent_matrix(paper_mu_model, paper_mu_l
     """The slow loop linearised at rest at q = 0, assembled here from the public mass matrix:
     M theta'' + diag(0, K) theta = E u, u = -M11 (K_D q' + K_P q) with the paper's K_P = 2.25 I, K_D = 3 I.
     Its least damping ratio (numpy) is the table's 0.0033, the same as linearised_loop's least flexible
-    damping: the slow control leaves the flexible modes almost undamped."""
+    damping, to 5e-13 relative (two eigendecompositions of matrices assembled differently: measured 4.3e-14):
+    the slow control leaves the flexible modes almost undamped."""
     import jax.numpy as jnp
 
     M = np.asarray(jflex.mass_matrix(paper_mu_model, jnp.zeros(6)))
@@ -111,7 +113,7 @@ def test_slow_loop_damping_from_an_independent_matrix(paper_mu_model, paper_mu_l
     ev = np.linalg.eigvals(A)
     zeta = -ev.real / np.abs(ev)
     assert_printed(float(np.min(zeta)), README["slow"]["damping"])
-    assert float(np.min(zeta)) == pytest.approx(float(np.min(paper_mu_loops["slow"].flexible_damping)), rel=1e-6)
+    assert float(np.min(zeta)) == pytest.approx(float(np.min(paper_mu_loops["slow"].flexible_damping)), rel=5e-13)
 
 
 def test_paper_claims_at_twice_the_measured_values(paper_mu_runs, paper_mu_loops):

@@ -154,6 +154,43 @@ def _as_model(model) -> _Model:
 
     def value(G, mu):
         out = model(G, mu)
+        return out[0], (out, jnp.asarray(mu))
+
+    def derivatives(G, mu, aux):
+        # The whole evaluation was made at the weight aux[1]: reused at that weight, redone at another.
+        out, at = aux
+        return jax.lax.cond(mu == at, lambda: out, lambda: model(G, mu))
+
+    return _Model(value, derivatives)
+
+
+def terms_model(evaluate) -> _Model:
+    """The `_Model` of phi = J + mu sum_i B_i from ``evaluate(G) -> (ok, (J, g, H), ((B_i, g_i, H_i), ...))``.
+
+    The whole evaluation is the first phase and does not depend on mu, so the derivatives at a new barrier
+    weight are a sum of the stored parts (no second evaluation in the compiled loop); phi is inf where not
+    ``ok`` or not finite.
+    """
+
+    def combine(parts, mu):
+        ok, (f, g, H), barriers = parts
+        for b, gb, Hb in barriers:
+            f, g, H = f + mu * b, g + mu * gb, H + mu * Hb
+        return jnp.where(ok & jnp.isfinite(f), f, jnp.inf), g, H
+
+    def value(G, mu):
+        parts = evaluate(G)
+        return combine(parts, mu)[0], parts
+
+    return _Model(value, lambda G, mu, parts: combine(parts, mu))
+
+
+def mu_free_model(model) -> _Model:
+    """The `_Model` of a model(G, mu) that does not read mu (a stabilisation stage's function): evaluated whole
+    in the first phase and reused at any weight."""
+
+    def value(G, mu):
+        out = model(G, mu)
         return out[0], out
 
     return _Model(value, lambda G, mu, out: out)
@@ -211,7 +248,8 @@ def _scaled_eigh(H, scale):
     """The eigendecomposition of the Hessian in the coordinates G / scale (symmetrised)."""
     s = scale.ravel()
     Hx = H * jnp.outer(s, s)
-    return jnp.linalg.eigh(0.5 * (Hx + Hx.T))
+    e, V = jnp.linalg.eigh(0.5 * (Hx + Hx.T))
+    return e, V
 
 
 class _TRState(eqx.Module):
@@ -228,6 +266,8 @@ class _TRState(eqx.Module):
     stationarity: Array
     stalled: Array
     eigh: tuple  # (e, V) of the Hessian in the coordinates G / scale
+    aux: Any  # the model's first phase at G (independent of mu): the derivatives at a new mu reuse it
+    fresh: Array  # phi and its derivatives not yet evaluated: the first step evaluates them (see init)
 
 
 def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_iterations, max_stages,
@@ -238,11 +278,14 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
     phi = inf at infeasible G; a `_Model` is evaluated in two phases: the value
     at every trial point, the derivatives only where it is accepted (about a
     quarter of the trial points is rejected). The state carries phi, its
-    derivatives and the eigendecomposition of the scaled Hessian at the current
-    iterate (a rejected step shrinks the region and reuses it): each iteration
-    evaluates the model once, at the trial point, and again only when mu
-    changes. Under vmap the conditionals become selects and every phase is
-    computed.
+    derivatives, the model's first phase (which does not depend on mu) and the
+    eigendecomposition of the scaled Hessian at the current iterate (a rejected
+    step shrinks the region and reuses it): each iteration evaluates the first
+    phase once, at the trial point, and the derivatives once, at the accepted
+    point or at the new mu. The start is evaluated by the first step (``fresh``,
+    not counted as an iteration), so the compiled loop holds one copy of each
+    phase and no program of its own for the start. Under vmap the conditionals
+    become selects and every phase is computed.
 
     The step is the exact trust-region step of the scaled model; its acceptance and the radius
     update are ``update`` (`jflex.linalg.TrustRegionUpdate`, default `INTERIOR_UPDATE`). `BarrierNewton`
@@ -257,17 +300,22 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
     update = INTERIOR_UPDATE if update is None else update
 
     def init(G0, mu0):
-        f, g, H = model(G0, mu0)
-        scale = rescale(G0)
+        # No model evaluation here: the first step evaluates phi and its derivatives at G0 through the
+        # loop's own model call (one copy of the model in the compiled loop, no program of its own for init).
+        G0 = jnp.asarray(G0)
+        k = G0.size
+        eye = jnp.eye(k, dtype=G0.dtype)
         return _TRState(
-            G=G0, f=f, g=g, H=H, mu=jnp.asarray(mu0), radius=jnp.asarray(1.0), scale=scale,
-            stage_iter=jnp.asarray(0), iterations=jnp.asarray(0), stage=jnp.asarray(0),
-            stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False), eigh=_scaled_eigh(H, scale),
+            G=G0, f=jnp.asarray(jnp.inf, G0.dtype), g=jnp.zeros_like(G0), H=eye, mu=jnp.asarray(mu0),
+            radius=jnp.asarray(1.0), scale=rescale(G0), stage_iter=jnp.asarray(0), iterations=jnp.asarray(0),
+            stage=jnp.asarray(0), stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False),
+            eigh=(jnp.ones(k, G0.dtype), eye), fresh=jnp.asarray(True),
+            aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(model.value, G0, mu0)[1]),
         )
 
     def cond(st):
-        done = (st.stage >= max_stages) | (st.iterations >= max_iterations) | ~jnp.isfinite(st.f)
-        return ~done
+        done = (st.stage >= max_stages) | (st.iterations >= max_iterations) | (~jnp.isfinite(st.f) & ~st.fresh)
+        return ~done | st.fresh
 
     def body(st):
         f = st.f
@@ -275,29 +323,34 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
         gx = st.g.ravel() * s
         Hx = st.H * jnp.outer(s, s)
         rs = jnp.linalg.norm(gx) / jnp.abs(f)
-        p = _trust_region_step_eigh(gx, st.eigh, st.radius)
+        fresh = st.fresh
+        p = jnp.where(fresh, 0.0, _trust_region_step_eigh(gx, st.eigh, st.radius))
         G_new = st.G + (p * s).reshape(st.G.shape)
         f_new, aux = model.value(G_new, st.mu)
         pred = -(gx @ p + 0.5 * p @ Hx @ p)
         # Next to a stationary point the predicted decrease falls below the rounding of phi and the ratio is
         # noise: the Newton step is then taken if phi does not rise by more than its rounding (``noise``).
         ratio, in_noise = update.ratio(f, f_new, pred)
-        accept = update.accept(f, f_new, ratio, in_noise)
-        radius = update.radius(st.radius, ratio, accept, jnp.linalg.norm(p))
+        accept = update.accept(f, f_new, ratio, in_noise) & ~fresh
+        radius = jnp.where(fresh, st.radius, update.radius(st.radius, ratio, accept, jnp.linalg.norm(p)))
         G = jnp.where(accept, G_new, st.G)
-        current = jax.lax.cond(accept, lambda: model.derivatives(G_new, st.mu, aux), lambda: (f, st.g, st.H))
+        # The first phase at the new iterate: the trial's if taken (the first step's trial is G0 itself).
+        taken = accept | fresh
+        aux_at_G = jax.tree.map(lambda a, b: jnp.where(taken, a, b), aux, st.aux)
         stalled = radius < 1e-13
-        stage_done = (rs <= inner_tol) | (st.stage_iter + 1 >= max_inner) | stalled
-        last_stage = st.mu * mu_factor < mu_final * jnp.abs(current[0])
+        stage_done = ((rs <= inner_tol) | (st.stage_iter + 1 >= max_inner) | stalled) & ~fresh
+        last_stage = st.mu * mu_factor < mu_final * jnp.abs(jnp.where(accept, f_new, f))
         # A stalled stage ends the run: the barrier point is then within rounding of the margin.
         run_ends = last_stage | stalled | (st.stage + 1 >= max_stages) | (st.iterations + 1 >= max_iterations)
         new_mu = stage_done & ~run_ends
         next_mu = jnp.where(new_mu, st.mu * mu_factor, st.mu)
         next_stage = jnp.where(stage_done, jnp.where(last_stage | stalled, max_stages, st.stage + 1), st.stage)
-        # (Under vmap this cond becomes a select: the model is then evaluated twice per iteration.)
-        f_cur, g_cur, H_cur = jax.lax.cond(new_mu, lambda: model(G, next_mu), lambda: current)
+        # One derivative evaluation per iteration, at the new iterate and the new weight (the first phase does
+        # not depend on mu); under vmap the cond becomes a select and it is made at every iteration.
+        f_cur, g_cur, H_cur = jax.lax.cond(taken | new_mu, lambda: model.derivatives(G, next_mu, aux_at_G),
+                                           lambda: (f, st.g, st.H))
         scale = jnp.where(stage_done, rescale(G), st.scale)
-        eigh = jax.lax.cond(accept | stage_done, lambda: _scaled_eigh(H_cur, scale), lambda: st.eigh)
+        eigh = jax.lax.cond(accept | stage_done | fresh, lambda: _scaled_eigh(H_cur, scale), lambda: st.eigh)
         return _TRState(
             G=G,
             f=f_cur,
@@ -306,29 +359,37 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
             mu=next_mu,
             radius=jnp.where(stage_done, jnp.maximum(radius, 1.0), radius),
             scale=scale,
-            stage_iter=jnp.where(stage_done, 0, st.stage_iter + 1),
-            iterations=st.iterations + 1,
+            stage_iter=jnp.where(stage_done | fresh, 0, st.stage_iter + 1),
+            iterations=st.iterations + jnp.where(fresh, 0, 1),
             stage=next_stage,
-            stationarity=rs,
-            stalled=stalled,
+            stationarity=jnp.where(fresh, st.stationarity, rs),
+            stalled=stalled & ~fresh,
             eigh=eigh,
+            aux=aux_at_G,
+            fresh=jnp.asarray(False),
         )
 
     return init, cond, body
 
 
-def sum_models(models):
-    """model(G, mu) -> the sums of the models' (value, gradient, Hessian); inf if any value is.
+def sum_models(models) -> _Model:
+    """The `_Model` of the sum of the models' (value, gradient, Hessian); inf if any value is.
 
-    A Python sum, not a vmap: a vmap of the models inside the optimiser's loop
-    deadlocks on CPU with jaxlib 0.10.2 (batched LAPACK, see `jflex.gain_schedule`).
+    Each model's two phases are kept (the first phase of the sum is every model's first phase). A Python sum,
+    not a vmap: a vmap of the models inside the optimiser's loop deadlocks on CPU with jaxlib 0.10.2
+    (batched LAPACK, see `jflex.gain_schedule`).
     """
+    models = [_as_model(m) for m in models]
 
-    def model(G, mu):
-        parts = [m(G, mu) for m in models]
+    def value(G, mu):
+        parts = [m.value(G, mu) for m in models]
+        return sum(f for f, _ in parts), tuple(aux for _, aux in parts)
+
+    def derivatives(G, mu, auxes):
+        parts = [m.derivatives(G, mu, aux) for m, aux in zip(models, auxes)]
         return tuple(sum(x[i] for x in parts) for i in range(3))
 
-    return model
+    return _Model(value, derivatives)
 
 
 
@@ -413,6 +474,9 @@ class BarrierNewton(AbstractDesignSolver):
 
     def terminate(self, objective, state):
         return ~self._loop(objective)[1](state)
+
+    def is_iteration(self, objective, state):
+        return ~state.fresh  # the first step evaluates phi and its derivatives at G0 (`_trust_region_loop`)
 
     def postprocess(self, objective, state):
         limit = int(state.iterations) >= int(self.max_iterations)

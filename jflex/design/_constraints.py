@@ -37,8 +37,13 @@ from jaxtyping import Array, Complex, Float
 from ._ltr import LTRProblem, closed_loop
 from ._ltr_derivatives import EigenFactor, eigen_factor
 
-#: The condition number of an eigenvalue above which it is taken to be about to coalesce with another.
-DEFECTIVE_CONDITION = 1e4
+#: The condition number of an eigenvalue above which it is taken to be about to coalesce with another (and
+#: its pair's cluster constraints replace it). The derivatives of a single eigenvalue grow with its condition
+#: number (the second ones with its square): on the paper problem (2, 2) with the bound, the face of the
+#: fastest eigenvalue at condition 4.2e3 took 3,655-4,768 face iterations and ended at a point that
+#: rounding moved (certified on two BLAS threads, stalled at KKT 4e-5 after an unrelated change), where the
+#: pair's face converges in about 170 to the same point on one and two threads (docs/compensator.md).
+DEFECTIVE_CONDITION = 1e3
 
 #: Newton steps on the invariant-subspace equation of a pair (from the subspace at the point
 #: itself: exact first and second derivatives there, values converged to rounding nearby).

@@ -46,7 +46,7 @@ from jaxtyping import Array, Float
 
 from ..linalg import kron_factor, kron_solve, solve_lyapunov
 from ..validation import check_option
-from ._barrier_newton import BarrierNewton, barrier_newton_host
+from ._barrier_newton import BarrierNewton, barrier_newton_host, mu_free_model, sum_models, terms_model
 from ._constraints import SpectralConstraints
 from ._ltr import LTRProblem, closed_loop
 from ._ltr_derivatives import derivatives, eigen_factor
@@ -385,22 +385,16 @@ def _h2_model(problems: tuple[H2Problem, ...], theta_safe, constraints: Spectral
     """model(theta, mu) -> (phi, grad, Hessian) of phi = sum_i J_i + mu sum_i barriers_i; inf if infeasible."""
     terms = constraints.barrier_terms("margin")
 
-    def one(problem, theta, mu):
+    def one(problem, theta):
         G = problem.gain(theta)
         factor = eigen_factor(closed_loop(problem, G))
         ok = constraints.is_feasible(factor.lam) & jnp.all(jnp.isfinite(theta))
         Gs = jnp.where(ok, G, problem.gain(theta_safe))
         J, g, H = h2_derivatives(problem, Gs)
-        for b, gb, Hb in derivatives(problem, Gs, terms, solver="kron"):
-            J, g, H = J + mu * b, g + mu * gb, H + mu * Hb
-        gt, Ht = _project(problem, g, H)
-        return jnp.where(ok & jnp.isfinite(J), J, jnp.inf), gt, Ht
+        barriers = tuple((b, *_project(problem, gb, Hb)) for b, gb, Hb in derivatives(problem, Gs, terms, solver="kron"))
+        return ok, (J, *_project(problem, g, H)), barriers
 
-    def model(theta, mu):
-        parts = [one(p, theta, mu) for p in problems]
-        return tuple(sum(x[i] for x in parts) for i in range(3))
-
-    return model
+    return sum_models([terms_model(functools.partial(one, p)) for p in problems])
 
 
 @functools.lru_cache(maxsize=None)
@@ -426,11 +420,7 @@ def _stabilise_theta_model(problems, c):
         (b, g, H), = derivatives(problem, G, (("log_trace", -c),), solver="kron")
         return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), *_project(problem, g, H)
 
-    def model(theta, mu):
-        parts = [one(p, theta) for p in problems]
-        return tuple(sum(x[i] for x in parts) for i in range(3))
-
-    return model
+    return sum_models([mu_free_model(lambda theta, mu, p=p: one(p, theta)) for p in problems])
 
 
 def _gain(problem, theta) -> np.ndarray:

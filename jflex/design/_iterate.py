@@ -75,6 +75,11 @@ class AbstractDesignSolver(eqx.Module):
     def postprocess(self, objective, state) -> SolverOutcome:
         raise NotImplementedError
 
+    def is_iteration(self, objective, state):
+        """Whether the step from ``state`` is an iteration (recorded as an iterate); a solver whose first step
+        only evaluates its start says False there."""
+        return True
+
     def compiled(self) -> AbstractDesignSolver:
         """The solver as the compiled drivers see it (e.g. an iteration limit made an array, so that a new
         limit does not recompile)."""
@@ -104,8 +109,9 @@ def _chunk(solver, objective, st, chunk):
 
     def one(st, _):
         go = ~solver.terminate(objective, st)
+        counted = go & solver.is_iteration(objective, st)
         st = jax.lax.cond(go, lambda s: solver.step(objective, s), lambda s: s, st)
-        return st, (st.G, go)
+        return st, (st.G, counted)
 
     st, (Gs, ran) = jax.lax.scan(one, st, None, length=chunk)
     return st, ~solver.terminate(objective, st), Gs, ran

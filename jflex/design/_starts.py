@@ -16,7 +16,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..linalg import spectral_abscissa
-from ._barrier_newton import barrier_newton_host, _eigvals, _factor_below, sum_models
+from ._barrier_newton import barrier_newton_host, _eigvals, _factor_below, mu_free_model, sum_models
 from ._ltr import LTRProblem, _check_gain, closed_loop
 from ._ltr_derivatives import derivatives
 
@@ -189,7 +189,7 @@ def _stabilise_model(problems, c, r=None):
         b, g, H = (sum(x[i] for x in parts) for i in range(3))
         return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
 
-    return sum_models([functools.partial(one, p) for p in problems])
+    return sum_models([mu_free_model(functools.partial(one, p)) for p in problems])
 
 
 
