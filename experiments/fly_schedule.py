@@ -1,7 +1,7 @@
 """Fly the gain-scheduled compensator (issue 27, part 2) beside the q2 = 0 and multi-model compensators.
 
-    python experiments/fly_schedule.py [--out results/fly_schedule] [--docs docs] [--n 25] [--schedule S.npz]
-                                       [--schedule-option key=value ...]
+    python experiments/fly_schedule.py [--out results/fly_schedule] [--docs docs] [--n 25] [--refine 3]
+                                       [--no-nudge] [--no-carry] [--schedule S.npz] [--schedule-option key=value ...]
 
 On the paper_mu arm, for the paper's manoeuvre (q2 from -90 to 0 deg in 4 s) and a folded one (q2 from -150 to
 +150 deg in 4 s), both run to 8 s with the 1 ms zero-order hold, this flies
@@ -11,13 +11,17 @@ On the paper_mu arm, for the paper's manoeuvre (q2 from -90 to 0 deg in 4 s) and
 - ``multi-model``: the composite output control with `jflex.multi_model_design` over q2 in {-60, -30, 0, 30, 60}
   deg (rho 1e-2, its own stabilising start);
 - ``scheduled``: the composite output control with `jflex.ScheduledGain` of `jflex.gain_schedule` over n values
-  of q2 on [-pi, pi] (warm-started from the q2 = 0 compensator; rho 1e-2, and the pole bound 1000 if this
-  jflex's `gain_schedule` takes it), interpolated at the measured q2 at every sample;
+  of q2 on [-pi, pi] (warm-started from the q2 = 0 compensator; rho 1e-2, the pole bound 1000, each start the
+  neighbour's gain nudged inside the constraints (``nudge=True``), each element kept on its neighbour's branch
+  (``carry_branch=True``), and ``refine`` levels of midpoints inserted
+  where the interpolant does not keep half the margin), interpolated at the measured q2 at every sample;
 - ``scheduled LQR``: the composite full-state control with the schedule's full-state LQR gains K*(q2).
 
 For each it reports the largest spectral radius of the sampled-data loop linearised at rest along the path
-(`jflex.linearised_loop` at 13 configurations; < 1: stable there), the elastic energy ratio, the tip's residual
-RMS after the manoeuvre and the joint RMS error (`jflex.simulation_metrics`). Writes fly_schedule.csv,
+(`jflex.linearised_loop` at PATH_POINTS configurations; < 1: stable there), the elastic energy ratio, the tip's
+residual RMS after the manoeuvre and the joint RMS error (`jflex.simulation_metrics`); and, for the scheduled
+compensator, the frozen fast loop A~ - B~ G(q2) C~ with the interpolated gain on a FINE_STEP_DEG grid along each
+manoeuvre's q2 range. Writes fly_schedule.csv,
 fly_schedule.md and fly_schedule.png into ``--docs``, and the schedule (schedule.npz) into ``--out``.
 """
 
@@ -44,6 +48,7 @@ from jflex.report import write_csv  # noqa: E402
 STRUCTURE = jflex.CompensatorStructure((1, 3))
 RHO = 1e-2  # the simulations' compensator weight (jflex.control.SIMULATION_COMPENSATOR)
 PATH_POINTS = 13
+FINE_STEP_DEG = 0.25
 SCENARIOS = {
     "paper (-90 -> 0 deg)": jflex.Scenario.paper(),
     "folded (-150 -> +150 deg)": jflex.Scenario((0.0, np.deg2rad(-150.0)), (0.0, np.deg2rad(150.0)), 4.0),
@@ -68,6 +73,9 @@ def design_schedule(params, grid, start, extra):
     if "max_pole_magnitude" in parameters:
         options["max_pole_magnitude"] = 1000.0
     options.update(extra)
+    for key in ("refine", "nudge", "carry_branch"):
+        if key in options and key not in parameters:
+            options.pop(key)
     if "start" in parameters:
         options["start"] = start
     t0 = time.perf_counter()
@@ -95,6 +103,15 @@ def frozen_check(params, gain):
     return np.degrees(between), np.asarray(abscissa)
 
 
+def fine_check(params, gain, q2_from_deg, q2_to_deg):
+    """(q2 in deg, spectral abscissa of the frozen fast loop with ``gain.at(q2)``) every FINE_STEP_DEG on a range."""
+    lo, hi = sorted((q2_from_deg, q2_to_deg))
+    where = np.arange(lo, hi + 1e-9, FINE_STEP_DEG)
+    abscissa = [float(np.max(np.linalg.eigvals(np.asarray(
+        gain.at(np.deg2rad(x)).closed_loop(jflex.fast_subsystem(params, np.deg2rad(x))))).real)) for x in where]
+    return where, np.asarray(abscissa)
+
+
 def path_radius(params, scenario, gain):
     """(largest sampled-loop spectral radius along the path, the q2 where it is, all of them)."""
     radii, q2s = [], []
@@ -115,6 +132,9 @@ def main(argv=None):
     ap.add_argument("--out", default="results/fly_schedule")
     ap.add_argument("--docs", default="docs")
     ap.add_argument("--n", type=int, default=25, help="schedule grid points on [-pi, pi]")
+    ap.add_argument("--refine", type=int, default=3, help="gain_schedule(refine=): levels of midpoint refinement")
+    ap.add_argument("--no-nudge", action="store_true", help="gain_schedule(nudge=False): the old starts")
+    ap.add_argument("--no-carry", action="store_true", help="gain_schedule(carry_branch=False): the face's points")
     ap.add_argument("--schedule", help="a schedule.npz of an earlier run (q2, G, K_full, converged)")
     ap.add_argument("--schedule-option", action="append", default=[], help="key=value for jflex.gain_schedule")
     args = ap.parse_args(argv)
@@ -142,12 +162,19 @@ def main(argv=None):
         source = f"loaded from {args.schedule} ({str(data['source'])})"
     else:
         grid = np.linspace(-np.pi, np.pi, args.n)
-        schedule, options, seconds = design_schedule(params, grid, nominal["compensator"],
-                                                     _parse_options(args.schedule_option))
+        extra = {"refine": args.refine, "nudge": not args.no_nudge, "carry_branch": not args.no_carry,
+                 **_parse_options(args.schedule_option)}
+        schedule, options, seconds = design_schedule(params, grid, nominal["compensator"], extra)
         q2, G, converged = np.asarray(schedule.q2), np.asarray(schedule.G), np.asarray(schedule.converged, bool)
         K_full = np.stack([np.asarray(schedule.stats[i]["K_full"]) for i in range(schedule.batch_size)])
         source = (f"jflex.gain_schedule(paper_mu, {args.n} q2 on [-pi, pi], warm start: the q2 = 0 compensator, "
-                  f"{options}), {seconds:.0f} s")
+                  f"{options}), {q2.size} elements, {seconds:.0f} s")
+        starts = [schedule.stats[i]["start"] for i in range(schedule.batch_size)]
+        say("starts: " + ", ".join(f"{k} {starts.count(k)}" for k in sorted(set(starts))))
+        cont = jflex.batch.continuity_of(schedule)
+        say(f"continuity: {int(cont.switch.sum())} branch switches, {int(cont.interpolable.sum())} of "
+            f"{cont.jump.size} intervals interpolable; not interpolable at q2 (deg) "
+            f"{[(round(float(np.degrees(a)), 2), round(float(np.degrees(b)), 2)) for a, b in zip(cont.q2_left[~cont.interpolable], cont.q2_right[~cont.interpolable])]}")
         with atomic_write(os.path.join(args.out, "schedule.npz"), "wb") as f:
             np.savez(f, q2=q2, G=G, K_full=K_full, converged=converged, source=source)
         say("\n".join(schedule.messages()))
@@ -162,6 +189,12 @@ def main(argv=None):
     bad = abscissa >= 0
     say(f"frozen fast loop of the scheduled compensator at the nodes and midpoints: unstable at {int(bad.sum())} of "
         f"{abscissa.size} (q2 = {np.round(where[bad], 1).tolist()} deg; abscissa up to {abscissa.max():.4g})")
+    for scenario_name, scenario in SCENARIOS.items():
+        where, abscissa = fine_check(params, scheduled, *np.degrees([float(scenario.q_start[1]), float(scenario.q_end[1])]))
+        bad = abscissa >= 0
+        say(f"{scenario_name}: frozen fast loop of the scheduled compensator every {FINE_STEP_DEG} deg: stable at "
+            f"{int((~bad).sum())} of {abscissa.size}, abscissa at most {abscissa.max():.4g} (at {where[np.argmax(abscissa)]:+.2f} deg)"
+            + (f"; unstable at q2 = {np.round(where[bad], 2).tolist()[:20]} deg" if bad.any() else ""))
     gains = {"slow": None, "q2=0": nominal["compensator"], "multi-model": jflex.fast_gain(multi),
              "scheduled": scheduled, "scheduled LQR": scheduled_lqr}
 

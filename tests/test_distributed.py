@@ -5,9 +5,12 @@ The sweep is the full-state q2 = 0 design (`--design full_state`: no compensator
 values of q2 in chunks of 3, so that a run has 3 chunks and a kill after the first leaves work to resume. To keep
 the cost down one two-process run serves both claims: killed after its first chunk, resumed, and compared with the
 one-process run.
+`jflex schedule --grid 3 --quick` by two processes against one (q2 = -pi, 0, pi: step 1 of the continuation puts
+one element on each process): the files equal bit for bit, process 0 alone writing.
 Every subprocess has a timeout: a hung collective fails the test instead of hanging the suite.
 """
 
+import json
 import os
 import signal
 import socket
@@ -18,7 +21,7 @@ import numpy as np
 import pytest
 
 import jflex
-from jflex.batch import check_coordinator, initialize_processes
+from jflex.batch import check_coordinator, initialize_processes, process_map
 
 pytestmark = pytest.mark.slow
 
@@ -53,11 +56,11 @@ def _start(out, log, processes=None, process_id=None, port=None, **env):
     return subprocess.Popen(args, env=_env(**env), stdout=open(log, "w"), stderr=subprocess.STDOUT, text=True)
 
 
-def _wait(procs, logs):
-    """Wait for every process (TIMEOUT_S in all); on a timeout kill them all and fail with their output."""
+def _wait(procs, logs, timeout=TIMEOUT_S):
+    """Wait for every process (``timeout`` seconds each); on a timeout kill them all and fail with their output."""
     try:
         for p in procs:
-            p.wait(timeout=TIMEOUT_S)
+            p.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
         for p in procs:
             if p.poll() is None:
@@ -152,6 +155,82 @@ def test_two_processes_write_the_one_process_result_bit_for_bit(runs):
     assert len(rows) == 1 + 9 and "True" in "".join(rows) and "False" in "".join(rows)  # a real sweep, both kinds
 
 
+#: `jflex schedule` on the smallest grid that puts one element on each process: q2 in (-pi, 0, pi), so the
+#: continuation's step 0 is q2 = 0 alone and step 1 is -pi and pi, one on each process (the sweeps of the
+#: elements and of the q2 = 0 design go through batch_map over both processes' devices). No multi-model
+#: design: it runs on every process alone, and half of the command's time went to it.
+SCHEDULE = ["-m", "jflex", "schedule", "--grid", "3", "--no-multi-model", "--no-progress"]
+#: Seconds a run may take (about 2 minutes of CPU per process on a cold compilation cache, several times that on
+#: a loaded machine): the limit stops a hang.
+SCHEDULE_TIMEOUT_S = 1200
+
+
+def _start_schedule(out, log, processes=None, process_id=None, port=None):
+    args = [sys.executable, *SCHEDULE, "--out", str(out)]
+    if processes is not None:
+        args += ["--processes", str(processes), "--process-id", str(process_id), "--coordinator", f"127.0.0.1:{port}"]
+    return subprocess.Popen(args, env=_env(), stdout=open(log, "w"), stderr=subprocess.STDOUT, text=True)
+
+
+def _without_times(tree):
+    """A JSON tree without its wall times (the keys ending in time_s), the only entries two runs may differ in."""
+    if isinstance(tree, dict):
+        return {k: _without_times(v) for k, v in tree.items() if not k.endswith("time_s")}
+    if isinstance(tree, list):
+        return [_without_times(v) for v in tree]
+    return tree
+
+
+@pytest.fixture(scope="module")
+def schedule_runs(tmp_path_factory):
+    """``jflex schedule`` by one process, then by two (which load from the suite's compilation cache the
+    one-element programs the first compiled: `jflex.batch.process_map` runs the same ones)."""
+    tmp = tmp_path_factory.mktemp("distributed_schedule")
+    (code,), (out,) = _wait([_start_schedule(tmp / "one", tmp / "one.log")], [tmp / "one.log"], SCHEDULE_TIMEOUT_S)
+    port, logs = _free_port(), [tmp / "two0.log", tmp / "two1.log"]
+    codes, outputs = _wait([_start_schedule(tmp / "two", logs[i], 2, i, port) for i in range(2)], logs,
+                           SCHEDULE_TIMEOUT_S)
+    return {"one": tmp / "one", "two": tmp / "two", "codes": codes + [code], "outputs": outputs + [out]}
+
+
+def test_two_process_schedule_writes_the_one_process_result_bit_for_bit(schedule_runs):
+    # Same elements, same programs: every element's interior point runs in the same one-element program in both
+    # runs (`jflex.batch.process_map`: process 0 takes q2 = 0 and -pi, process 1 pi, against all three in one
+    # process), and what runs on the host (the q2 = 0 start design, the repaired starts, the active-set phase,
+    # the certificate, the sweeps) is the same code on the same inputs on every process;
+    # the gather is a copy. So the files are equal bit for bit: schedule.csv holds every float as its repr
+    # (cost, KKT residual, abscissa, largest pole, iterations, sigma_min, damping, the gain jump, every gain
+    # g_i_j), so equal text is equal bits, and schedule.json (the summary, every element's stats and message,
+    # G, J and the KKT residuals) is equal once its wall times are left out. Equality to a tolerance would not
+    # do: the interior point amplifies a last-bit difference of its start or its arithmetic (batch_map's
+    # shard program rounds differently with 1 or 2 devices) to different certified end points, J 1926.146
+    # against 1926.113 at q2 = pi with gains 2-25x apart (both KKT <= 1e-6).
+    one, two = schedule_runs["one"], schedule_runs["two"]
+    assert schedule_runs["codes"] == [0, 0, 0]
+    assert (two / "schedule.csv").read_bytes() == (one / "schedule.csv").read_bytes()
+    a, b = (json.loads((d / "schedule.json").read_text()) for d in (one, two))
+    assert _without_times(b) == _without_times(a)
+
+
+def test_two_process_schedule_ends_cleanly_and_only_process_0_writes(schedule_runs):
+    # Every process exits with 0 (no deadlock: the timeout above stops a hang), process 0 wrote the five files of
+    # the one-process run and said so, process 1 printed neither the summary nor "wrote" (it computes only);
+    # the schedule is a real one: the three grid points in order, certified elements among them.
+    codes, outputs = schedule_runs["codes"], schedule_runs["outputs"]
+    assert codes == [0, 0, 0], [o[-2000:] for o in outputs]
+    one, two = schedule_runs["one"], schedule_runs["two"]
+    assert "wrote" in outputs[0] and "wrote" not in outputs[1] and "certified" not in outputs[1]
+    assert sorted(os.listdir(two)) == sorted(os.listdir(one)) == [
+        "schedule.csv", "schedule.json", "schedule.md", "schedule.png", "schedule_sweep.png"]
+    rows = (two / "schedule.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 and [r.split(",")[0] for r in rows[1:]] == ["-180.0", "0.0", "180.0"]
+    summary = json.loads((two / "schedule.json").read_text())["summary"]
+    assert summary["certified"] >= 1
+    # (also the CLI's smoke test) the summary's count of certified elements is the CSV's
+    import csv
+    assert summary["certified"] == sum(r["converged"] == "True" for r in csv.DictReader(open(two / "schedule.csv")))
+
+
 def test_bad_process_arguments_are_named_before_any_computation():
     # The checks run before jax.distributed.initialize, so they cannot touch this process's JAX runtime.
     with pytest.raises(ValueError, match="process_id must be < processes = 2"):
@@ -166,6 +245,14 @@ def test_bad_process_arguments_are_named_before_any_computation():
         check_coordinator("host:70000")
     assert check_coordinator("[::1]:8476") == "[::1]:8476"
     assert initialize_processes() is False and initialize_processes(1, 0, "127.0.0.1:1234") is False
+
+
+def test_process_map_names_a_bad_batch():
+    # Checked before anything is compiled: no leading axis in common, or nothing to map.
+    with pytest.raises(ValueError, match="one common leading axis, got leading sizes"):
+        process_map(lambda e: e, {"a": np.zeros(2), "b": np.zeros(3)})
+    with pytest.raises(ValueError, match="empty batch"):
+        process_map(lambda e: e, np.zeros((0, 2)))
 
 
 def test_cli_names_a_bad_process_flag(tmp_path, capsys):

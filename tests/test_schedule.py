@@ -120,19 +120,55 @@ def test_continuity_of_a_grid_that_does_not_close():
         schedule_continuity(q, _smooth_circle(q), midpoint_abscissa=np.zeros(3))
 
 
+# The `jflex schedule` CLI is run, one process and two, by tests/test_distributed.py (its files, rows and counts).
+
+
+# Carrying the branch (nudge=True, carry_branch=True) on a short arc, 10 deg steps from q2 = 0.
+CARRY_GRID_DEG = np.array([0.0, 10.0, 20.0])
+
+
+@pytest.fixture(scope="module")
+def carried(paper_mu_model, start):
+    return jflex.gain_schedule(paper_mu_model, np.deg2rad(CARRY_GRID_DEG), start, nudge=True, carry_branch=True)
+
+
+def _loop_abscissa(model, q2, G):
+    # alpha of the closed loop of eq. (20) built here from the plant at q2 (numpy's eigenvalues), not the schedule's.
+    structure = CompensatorStructure((1, 3))
+    H0, P0 = np.asarray(structure.H0()), np.asarray(structure.P0())
+    A, B, C = (np.asarray(m) for m in jflex.fast_subsystem(model, float(q2)))
+    N, P_w = G[:, :4], G[:, 4:]
+    return float(np.linalg.eigvals(np.block([[A, -B @ H0], [-N @ C, P0 - P_w @ H0]])).real.max())
+
+
 @pytest.mark.slow
-def test_schedule_cli_smoke(tmp_path):
-    # jflex schedule on the smallest circle grid (-180, 0, 180 deg) writes its files; the CSV has one row per q2
-    # and the JSON's count of certified elements is that of the CSV.
-    import csv
-    import json
+def test_carried_branch_interpolates_where_the_face_point_does_not(carried, paper_mu_model):
+    # Each element starts from its neighbour's certified gain nudged inside the constraints; where the active-set
+    # phase's point would leave the branch, the interior point's end is kept and the element says so. The check is
+    # the sampled property the schedule is for: the linear interpolant of neighbouring gains at the interval's
+    # midpoint (5 and 15 deg), by numpy's eigenvalues of the plant there.
+    starts = [st["start"] for st in carried.stats]
+    assert starts[0] == "given" and all(k.startswith("nudged") or k.startswith("continuation") for k in starts[1:])
+    q, G = np.asarray(carried.q2), np.asarray(carried.G)
+    mids = [_loop_abscissa(paper_mu_model, (q[i] + q[i + 1]) / 2, (G[i] + G[i + 1]) / 2) for i in range(2)]
+    # Stable at both midpoints (measured -0.0034 and -0.0119; the default schedule, nudge and carry_branch off, from
+    # the same start: -0.0017 and +3.09, its 10 and 20 deg elements from new starts at G = 0).
+    assert mids[0] <= -0.002 and mids[1] <= -0.006, mids
+    kept = [i for i in range(3) if carried.stats[i].get("branch_kept")]
+    assert kept, "no element kept its branch on this arc"
+    for i in kept:
+        # The face point it replaced: interpolated with the same neighbour, unstable at the midpoint (measured +1.09
+        # at 15 deg); its J lower by a relative 1e-4 at most (measured 2.7e-6: the face is flat), and the element
+        # says so.
+        face = carried.stats[i]["face_G"]
+        assert _loop_abscissa(paper_mu_model, (q[i - 1] + q[i]) / 2, (G[i - 1] + face) / 2) > 0
+        assert 0 <= carried.cost[i] - carried.stats[i]["face_cost"] <= 1e-4 * carried.cost[i]
+        assert "branch_kept" in carried[i].message
+        # Still within the constraints at its own q2.
+        assert _loop_abscissa(paper_mu_model, q[i], G[i]) <= -0.01 * (1 - 1e-8)
 
-    from jflex.report import main
 
-    assert main(["schedule", "--out", str(tmp_path), "--grid", "3", "--quick", "--no-progress"]) == 0
-    for name in ("schedule.csv", "schedule.json", "schedule.md", "schedule.png", "schedule_sweep.png"):
-        assert (tmp_path / name).stat().st_size > 0, name
-    rows = list(csv.DictReader(open(tmp_path / "schedule.csv")))
-    assert [float(r["q2_deg"]) for r in rows] == [-180.0, 0.0, 180.0]
-    summary = json.load(open(tmp_path / "schedule.json"))["summary"]
-    assert summary["certified"] == sum(r["converged"] == "True" for r in rows)
+def test_refine_must_be_a_level_count(paper_mu_model, start):
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="refine"):
+            jflex.gain_schedule(paper_mu_model, [0.0], start, refine=bad)

@@ -24,6 +24,7 @@ from ._distributed import initialize_from_arguments as initialize_from_arguments
 from ._distributed import initialize_processes as initialize_processes
 from ._distributed import is_main_process as is_main_process
 from ._distributed import is_multi_process as is_multi_process
+from ._distributed import process_map as process_map
 from ._sharding import BATCH_AXIS as BATCH_AXIS
 from ._sharding import batch_map as batch_map
 from ._sharding import several_cpu_devices as several_cpu_devices

@@ -218,3 +218,61 @@ def agree(check: Callable[[], Any]) -> Any:
     if kind:
         raise _AGREED_ERRORS[kind - 1](f"{message} (process 0)")
     return value
+
+
+_element_programs: dict = {}
+
+
+def process_map(fn: Callable, batched: Any, *, static: Any = None) -> Any:
+    """``fn`` over the leading axis of ``batched``, each element by the same one-element program on every process.
+
+    The elements are split into contiguous blocks, one per process (all of them with one process); each
+    process runs ``jax.jit(fn)`` on its elements one after the other, on its first local device, and the
+    blocks are gathered to every process (`process_allgather`, a copy). Every element is thus computed by
+    the same compiled program whatever the number of processes, so a run on N processes gives the
+    one-process result bit for bit (on machines of the same kind). `jflex.batch.batch_map` does not promise
+    that: the program of a device's shard depends on the mesh and the shard's length, and XLA may round
+    differently inside it; for an iteration that amplifies the last bits (a Newton run of a thousand steps
+    on a nonconvex cost) the end points then differ visibly.
+
+    Arguments:
+        fn: a pure function ``fn(element, static) -> pytree of arrays`` (``fn(element)`` when ``static`` is None).
+        batched: a pytree of arrays sharing a leading batch axis (every process passes the same).
+        static: a pytree passed to every element unbatched (the same on every process).
+
+    Returns:
+        The pytree of results with the batch axis first, as numpy arrays, on every process.
+
+    Raises:
+        ValueError: leaves without a common leading axis, or an empty batch.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(batched)
+    sizes = {np.shape(leaf)[0] if np.ndim(leaf) > 0 else None for leaf in leaves}
+    if len(sizes) != 1 or None in sizes:
+        raise ValueError(f"batched must be a pytree of arrays with one common leading axis, got leading sizes "
+                         f"{sorted(map(str, sizes))}")
+    size = sizes.pop()
+    if size < 1:
+        raise ValueError("batched must hold at least one element, got an empty batch")
+    key = (fn, static is None)
+    if key not in _element_programs:
+        _element_programs[key] = jax.jit((lambda e, s: fn(e)) if static is None else fn)
+    one = _element_programs[key]
+    count, me = (jax.process_count(), jax.process_index()) if is_multi_process() else (1, 0)
+    block = -(-size // count)
+
+    def element(i):
+        return jax.tree_util.tree_unflatten(treedef, [np.asarray(leaf)[i] for leaf in leaves])
+
+    mine = [jax.tree_util.tree_map(np.asarray, one(element(i), static))
+            for i in range(me * block, min((me + 1) * block, size))]
+    if count == 1:
+        return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *mine)
+    shapes = jax.eval_shape(one, element(0), static)
+    filler = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    mine += [filler] * (block - len(mine))
+    from jax.experimental import multihost_utils
+
+    stacked = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *mine)
+    gathered = multihost_utils.process_allgather(stacked, tiled=False)  # (count, block, ...)
+    return jax.tree_util.tree_map(lambda g: np.asarray(g).reshape((count * block,) + g.shape[2:])[:size], gathered)

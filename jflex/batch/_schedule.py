@@ -9,8 +9,9 @@ per unit of fast time: the options of `jflex.control.SIMULATION_COMPENSATOR`):
   neighbour's design (the interior point's end point, strictly inside the constraints, else the
   certified one), else that design brought inside the margin at this q2 (`jflex.stabilising_start`
   from it), else a stabilising start from G = 0 at this q2; no element is skipped;
-- the elements of one continuation step (the + and - directions) run in one compiled call
-  (`batch_map`: the interior point of `jflex.design.BarrierNewton` in a ``lax.while_loop``), then each
+- the elements of one continuation step (the + and - directions) are split over the processes
+  (`process_map`: the interior point of `jflex.design.BarrierNewton` in a ``lax.while_loop``, one
+  one-element program, so that several processes give the one-process result bit for bit), then each
   gets the active-set phase (`jflex.design.ActiveSet`) and the certificate of a single design
   (`jflex.design.certify`);
 - the continuity of the result along q2 (`schedule_continuity`): where the gains jump (a branch switch)
@@ -49,6 +50,7 @@ from ..design import (
 from ..design.solvers import BARRIER_DEFAULTS, loop
 from ..linalg import spectral_abscissa
 from ..model import ArmModel, ArmParams, arm_model, fast_subsystem
+from ._distributed import process_map
 from ._sharding import batch_map, stack_pytrees
 from ._sweep import check_grid, compensator_start
 
@@ -62,6 +64,12 @@ SCHEDULE_OBS_INDICES = tuple(SIMULATION_COMPENSATOR["obs_indices"])
 #: -REPAIR_TARGET * margin there (`jflex.stabilising_start` from it), so that the interior point starts
 #: strictly inside the margin without leaving the branch.
 REPAIR_TARGET = 1.2
+#: Before that repair (``nudge=True``): the neighbour's gain moved by least-norm linearised steps (at most
+#: NUDGE_STEPS, each at most NUDGE_MAX_STEP of |G|) until its nearly active constraints lie NUDGE_PUSH of their
+#: scale inside (`_nudge_inside`): a small move along the branch instead of a new minimisation.
+NUDGE_PUSH = 0.05
+NUDGE_STEPS = 6
+NUDGE_MAX_STEP = 0.2
 #: Options of `design_compensator` that apply to the q2 = 0 start design only (the elements are one run each).
 START_OPTIONS = ("starts", "start_seed", "polish", "rho_continuation")
 #: The q2 = 0 start design when no start is given: one interior-point run from `jflex.stabilising_start`,
@@ -78,6 +86,8 @@ SWITCH_ABSOLUTE = 0.5
 #: An interval is interpolable when it is no branch switch and the gains interpolated linearly at its
 #: midpoint keep at least this fraction of the margin there (alpha(A_c) <= -fraction * margin).
 INTERPOLATION_MARGIN = 0.5
+#: ``refine``: an interval narrower than this (rad) is not split (-pi and pi of a closed grid: one configuration).
+REFINE_MIN_WIDTH = 1e-9
 
 
 # --------------------------------------------------------------------------- kernels
@@ -103,8 +113,9 @@ def _element_kernel(element, static):
 
 
 def _problems(model, q2, structure, rho, devices):
-    out = batch_map(_problem_kernel, np.asarray(q2, dtype=float), static=(model, structure, jnp.asarray(rho)),
-                    devices=devices, sequential=True)
+    # One program per element whatever the number of processes (`process_map`): the problems, and so every
+    # element's run, are the same bits on one process or several.
+    out = process_map(_problem_kernel, np.asarray(q2, dtype=float), static=(model, structure, jnp.asarray(rho)))
     problems, lqr_ok = out
     return [jax.tree_util.tree_map(lambda x: x[i], problems) for i in range(len(q2))], np.asarray(lqr_ok)
 
@@ -121,13 +132,70 @@ def _inside(problem, G, margin, bound) -> bool:
     return bool(np.max(ev.real) < -margin and (bound is None or np.max(np.abs(ev)) < bound))
 
 
-def _start_at(problem, candidates, margin, bound):
-    """(G0, kind) for one element: the first candidate inside the constraints, else one repaired, else a new one."""
+def _nudge_inside(problem, G, spectral, push=NUDGE_PUSH, steps=NUDGE_STEPS):
+    """G moved by the least-norm steps that put its nearly active constraints (`SpectralConstraints.active_gradients`:
+    the margin, the bound, or their pair forms) at ``-push`` of their scale inside, linearised; None if that does not
+    bring it strictly inside within ``steps`` steps or a step changes G by more than NUDGE_MAX_STEP of its size.
+
+    A neighbour's certified gain ends on its constraints; at the next q2 it is just outside them. This small move
+    keeps it on its branch (`jflex.stabilising_start` from it minimises another function and can leave it)."""
+    G = np.asarray(G, dtype=float)
+    margin, bound = spectral.margin, spectral.max_pole_magnitude
+    for _ in range(steps):
+        if _inside(problem, G, margin * (1 + push / 2), None if bound is None else bound * (1 - push / 2)):
+            return jnp.asarray(G)
+        active = spectral.active_gradients(problem, jnp.asarray(G), rel_tol=2 * push)
+        if not active:
+            return None
+        A = np.stack([g for _, g, _ in active])
+        r = np.array([-push * spectral.get(name).scale - value for name, _, value in active])
+        try:
+            step = A.T @ np.linalg.lstsq(A @ A.T, r, rcond=None)[0]
+        except np.linalg.LinAlgError:
+            return None
+        if not (np.all(np.isfinite(step)) and np.linalg.norm(step) <= NUDGE_MAX_STEP * np.linalg.norm(G)):
+            return None
+        G = G + step.reshape(G.shape)
+    return jnp.asarray(G) if _inside(problem, G, margin, bound) else None
+
+
+def _keep_branch(d, problem, G_bar, G_nb, model, structure, rho, devices, q_nb, q_i, certify_options, events):
+    """``carry_branch``: the active-set phase's point, or the interior point's end ``G_bar`` where only the latter
+    can be interpolated with the neighbour's gain ``G_nb`` (its midpoint keeps `INTERPOLATION_MARGIN` of the
+    margin): the face method can travel far along a flat face of the bounded problem for a tiny decrease of J,
+    to another branch. The element then says so (event "branch_kept": both costs and the face's move)."""
+    q_mid = q_nb + 0.5 * _wrap_angle(q_i - q_nb)
+    (p_mid,), _ = _problems(model, [_wrap_angle(q_mid)], structure, rho, devices)
+    limit = -INTERPOLATION_MARGIN * certify_options["margin"]
+    alpha_face = float(np.max(_eig(p_mid, (np.asarray(G_nb) + np.asarray(d.G)) / 2).real))
+    if alpha_face <= limit:
+        return d
+    alpha_bar = float(np.max(_eig(p_mid, (np.asarray(G_nb) + np.asarray(G_bar)) / 2).real))
+    if not alpha_bar <= limit:
+        return d
+    kept = certify(problem, G_bar, **certify_options, events=list(events) + [("branch_kept", dict(
+        face_cost=float(d.cost), face_converged=bool(d.converged), face_midpoint_abscissa=alpha_face,
+        face_move=float(np.linalg.norm(np.asarray(d.G) - np.asarray(G_bar)) / np.linalg.norm(np.asarray(G_bar)))))])
+    if not np.isfinite(kept.cost):
+        return d
+    return dataclasses.replace(kept, stats={**kept.stats, "branch_kept": True, "face_cost": float(d.cost),
+                                            "face_converged": bool(d.converged), "face_G": np.asarray(d.G)})
+
+
+def _start_at(problem, candidates, margin, bound, repair_from=None, spectral=None):
+    """(G0, kind) for one element: the first candidate inside the constraints, else one repaired (``repair_from``,
+    default the last candidate), else a new one."""
     for kind, G in candidates:
         if _inside(problem, G, margin, bound):
             return jnp.asarray(G), kind
-    if candidates:
-        G, ok = stabilising_start(problem, jnp.asarray(candidates[-1][1]), target_abscissa=-REPAIR_TARGET * margin)
+        if spectral is not None and G is not None and np.all(np.isfinite(np.asarray(G))):
+            G = _nudge_inside(problem, G, spectral)
+            if G is not None:
+                return G, "nudged" + kind[len("continuation"):]
+    if repair_from is None and candidates:
+        repair_from = candidates[-1][1]
+    if repair_from is not None:
+        G, ok = stabilising_start(problem, jnp.asarray(repair_from), target_abscissa=-REPAIR_TARGET * margin)
         if ok and _inside(problem, G, margin, bound):
             return G, "repaired"
     G, ok = stabilising_start(problem, target_abscissa=-max(5 * margin, 0.05))
@@ -313,12 +381,15 @@ def gain_schedule(
     mode: str = "map",
     solver: BarrierNewton | None = None,
     progress: bool | Callable = False,
+    refine: int = 0,
+    nudge: bool = False,
+    carry_branch: bool = False,
     **design_options,
 ) -> Design:
     """The full-state LQR and the fixed-order compensator at every q2 of a grid, each element certified.
 
     Continuation along q2 from the element nearest q2 = 0 in both directions: step k designs the elements
-    k places above and below it (in sorted q2) together, in one compiled call (`batch_map`), each from its
+    k places above and below it (in sorted q2) together (split over the processes, ``mode``), each from its
     neighbour's design (module docstring: the start of every element, and what is done where that does
     not meet the constraints). Each element is one interior-point run (`jflex.design.BarrierNewton`, the
     run of `design_compensator` from a given start), then, with a pole bound, the active-set phase
@@ -342,12 +413,30 @@ def gain_schedule(
         tol: the KKT tolerance of each element's certificate.
         active_set: run the active-set phase on each element (default: when there is a pole bound).
         devices: JAX devices to shard each step over (default all).
-        mode: "map" (default): each device runs its elements one after the other (``lax.map``) in one
-            compiled call; "vmap": ``jax.vmap`` of the interior point, for GPUs (on CPU its batched LAPACK
-            calls can deadlock in XLA's thread pool, docs/architecture.md: there it warns and runs "map").
+        mode: "map" (default): the elements of a step split over the processes, each element by one
+            one-element compiled program (`jflex.batch.process_map`: the result is the same bits on one
+            process or several; one device per process); "vmap": ``jax.vmap`` of the interior point sharded
+            over ``devices`` (`batch_map`), for GPUs (on CPU its batched LAPACK calls can deadlock in XLA's
+            thread pool, docs/architecture.md: there it warns and runs "map").
         solver: the `jflex.design.BarrierNewton` of each element (default `BARRIER_DEFAULTS`, the run of
             `design_compensator`).
         progress: print progress (True) or call ``progress(done, total)`` after each step.
+        refine: levels of adaptive refinement (default 0: none). At each level the midpoint of every interval
+            that is not interpolable (`schedule_continuity`: a branch switch, or the linear interpolant of the
+            gains at its midpoint keeps less than `INTERPOLATION_MARGIN` of the margin) is inserted into the
+            grid and designed from the interval's end nearer the first element (its interior end point, its
+            certified gain, nudged or repaired as at any step), else from the other end; all midpoints of a
+            level in one compiled call. The result then has the grid and the inserted points, in increasing q2.
+        nudge: (default False) before the repair by `jflex.stabilising_start`, try the neighbour's gain moved by
+            small least-norm steps until its nearly active constraints lie inside (`_nudge_inside`): it stays
+            on the neighbour's branch (start "nudged", "nudged_certified", and "..._other" from the far end
+            of a refined interval).
+        carry_branch: (default False) keep each element on its neighbour's branch: where the active-set phase's
+            point cannot be interpolated with the neighbour's gain (midpoint check as above) but the interior
+            point's end can, keep the latter (certified as any element, usually ``not_stationary``: it is
+            not the face's stationary point) and say so (event "branch_kept" with the face's J and move;
+            ``stats["branch_kept"]``, ``stats["face_cost"]``, ``stats["face_G"]``): the face of the bounded problem is so flat that
+            the face method can move G by more than its size for a relative decrease of J of order 1e-6.
         **design_options: fields of `BarrierNewton` (mu0, max_iterations, ...) for every element, and
             `START_OPTIONS` for the q2 = 0 start design (only when ``start`` is None).
 
@@ -363,15 +452,21 @@ def gain_schedule(
         first and for a new start), ``step`` (the continuation step), ``interior_cost`` (J after the interior
         point), and for the interval to the next element in sorted q2 (`schedule_continuity`):
         ``jump_next``, ``switch_next``, ``midpoint_abscissa_next``, ``interpolable_next`` (None for the last
-        element when the grid does not wrap). ``continuity_of(design)`` rebuilds the `ScheduleContinuity`.
+        element when the grid does not wrap), ``refine_level`` (0 for the grid's points, k for a midpoint
+        inserted at level k, with ``refined_from`` the q2 of its interval's ends) and, with ``carry_branch``,
+        ``branch_kept``. ``continuity_of(design)`` rebuilds the `ScheduleContinuity`.
 
     Raises:
         ValueError: bad grid, unknown options, options for the start design with a start given, a start of
-            the wrong shape, or a given start that misses the constraints at the first element.
+            the wrong shape, a given start that misses the constraints at the first element, or ``refine``
+            not an integer >= 0.
         RuntimeError: no start given and the q2 = 0 design found no stabilising gain.
     """
     t_all = time.perf_counter()
     q2 = check_grid("q2_grid", q2_grid)
+    if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
+        raise ValueError(f"refine must be an integer >= 0 (levels of midpoint refinement), got {refine!r}")
+    refine = int(refine)
     if constraints is not None:
         if margin != SCHEDULE_MARGIN or max_pole_magnitude != SCHEDULE_POLE_BOUND:
             raise ValueError("give constraints= or margin= / max_pole_magnitude=, not both")
@@ -429,34 +524,36 @@ def gain_schedule(
 
     static = (spectral, element_solver.compiled())
     phase = ActiveSet(None)
+    q2_all = [float(x) for x in q2]
     interior = [None] * q2.size  # the interior point's end point of each element
     final = [None] * q2.size
     designs = [None] * q2.size
-    steps = max(pos, q2.size - 1 - pos)
-    done = 0
-    for step in range(steps + 1):
-        members = [(order[pos], None)] if step == 0 else [
-            (order[p], order[p - d]) for p, d in ((pos + step, 1), (pos - step, -1)) if 0 <= p < q2.size]
-        todo, info = [], {}
-        for i, nb in members:
+    info: dict[int, dict] = {}
+
+    def design_batch(members):
+        """Design ``members`` [(element, neighbour or None, candidates, repair_from)] in one compiled call."""
+        todo = []
+        for i, nb, candidates, repair_from in members:
+            parents[i] = nb
             t0 = time.perf_counter()
-            if nb is None:
+            if nb is None and candidates is None:
                 G0, kind = G_start, start_kind
                 feasible_here = True
             else:
-                candidates = [(k, G) for k, G in (("continuation", interior[nb]), ("continuation_certified", final[nb]))
-                              if G is not None]
-                G0, kind = _start_at(problems[i], candidates, margin, bound)
+                G0, kind = _start_at(problems[i], candidates, margin, bound, repair_from, spectral if nudge else None)
                 feasible_here = kind.startswith("continuation")
-            info[i] = dict(start=kind, warm_start_feasible=bool(feasible_here), step=step,
-                           start_from_q2=float(q2[nb]) if nb is not None and kind != "stabilising_start" else np.nan,
-                           start_time_s=time.perf_counter() - t0)
+            src = other_of[i] if kind.endswith("_other") else nb
+            info[i] = dict(info.get(i, {}), start=kind, warm_start_feasible=bool(feasible_here),
+                           start_from_q2=float(q2_all[src]) if src is not None and kind != "stabilising_start"
+                           else np.nan, start_time_s=time.perf_counter() - t0)
             if G0 is not None:
                 todo.append((i, G0))
         if todo:
             batched = (stack_pytrees([problems[i] for i, _ in todo]), jnp.stack([G0 for _, G0 in todo]))
-            out = batch_map(_element_kernel, batched, static=static, devices=devices, pad_to=2,
-                            sequential=mode == "map")
+            if mode == "map":  # each element by one one-element program, on any number of processes
+                out = process_map(_element_kernel, batched, static=static)
+            else:
+                out = batch_map(_element_kernel, batched, static=static, devices=devices, pad_to=2, sequential=False)
         for k, (i, G0) in enumerate(todo):
             problem = problems[i]
             G, its = jnp.asarray(out["G"][k]), int(out["iterations"][k])
@@ -465,6 +562,7 @@ def gain_schedule(
             events = [("start", {})] if info[i]["start"] == "stabilising_start" else []
             info[i]["interior_cost"] = float(ltr_cost(problem, G, check=False)) if feasible else np.inf
             history = None
+            G_bar = G
             if active_set and feasible:
                 G, face_its, record = phase.phase(problem, G, spectral)
                 its += face_its
@@ -472,44 +570,195 @@ def gain_schedule(
                 history = dict(active_set=record)
             d = certify(problem, G, margin=margin, max_pole_magnitude=bound, tol=tol, iterations=its, events=events,
                         history=history)
+            nb = parents.get(i)
+            if carry_branch and G is not G_bar and nb is not None and final[nb] is not None and np.isfinite(d.cost):
+                d = _keep_branch(d, problem, G_bar, final[nb], model, structure, rho, devices, q2_all[nb], q2_all[i],
+                                 dict(margin=margin, max_pole_magnitude=bound, tol=tol, iterations=its, history=history),
+                                 events)
+                G = jnp.asarray(d.G)
             if not lqr_ok[i]:
                 d = dataclasses.replace(d, converged=False, result=RESULTS.infeasible)
             final[i] = G if np.isfinite(d.cost) else None
             designs[i] = d
-        for i, _ in members:
+        for i, nb, _, _ in members:
             if designs[i] is None:  # no start: the element says so (its gain: the neighbour's, not optimised)
-                nb = dict(members)[i]
                 G = final[nb] if nb is not None and final[nb] is not None else jnp.zeros(problems[i].n_gains)
                 d = certify(problems[i], G, margin=margin, max_pole_magnitude=bound, tol=tol)
                 designs[i] = dataclasses.replace(d, converged=False, result=RESULTS.no_stabilising_start,
                                                  events=(("warm_start_infeasible", {}),))
                 info[i]["interior_cost"] = np.nan
-            designs[i] = dataclasses.replace(designs[i], stats={
-                **designs[i].stats, **info[i], "K_full": np.asarray(problems[i].K_full), "lqr_stable": bool(lqr_ok[i])})
+
+    other_of: dict[int, int] = {}
+    parents: dict[int, int | None] = {}
+    steps = max(pos, q2.size - 1 - pos)
+    done = 0
+    for step in range(steps + 1):
+        if step == 0:
+            members = [(int(order[pos]), None, None, None)]
+        else:
+            members = []
+            for p, d in ((pos + step, 1), (pos - step, -1)):
+                if 0 <= p < q2.size:
+                    i, nb = int(order[p]), int(order[p - d])
+                    members.append((i, nb, _candidates(interior, final, nb, carry_branch), None))
+        for i, *_ in members:
+            info[i] = dict(step=step, refine_level=0)
+        design_batch(members)
         done += len(members)
         if report:
             report(done, q2.size)
 
-    G_all = np.stack([np.asarray(d.G) for d in designs])
-    costs = np.array([d.cost for d in designs])
-    mids = interval_midpoints(q2)
-    left, right = interval_ends(q2)
-    mid_problems, _ = _problems(model, mids, structure, rho, devices) if mids.size else ([], None)
-    mid_alpha = np.array([float(np.max(_eig(p, (G_all[a] + G_all[b]) / 2).real))
-                          if np.all(np.isfinite(G_all[a] + G_all[b])) else np.nan
-                          for p, a, b in zip(mid_problems, left, right)])
-    cont = schedule_continuity(q2, G_all, cost=costs, midpoint_abscissa=mid_alpha, margin=margin)
+    # Adaptive refinement: the midpoint of every interval that is not interpolable, from the end nearer the anchor;
+    # with carry_branch, then the far end again from that midpoint (and on outwards while that helps).
+    mid_cache: dict[tuple[int, int], float] = {}
+    alive = [True] * len(q2_all)
+
+    def interval_alpha(pairs):
+        """alpha(A_c) of the interpolant at the midpoint of each (a, b) (element indices), cached."""
+        need = [k for k in pairs if k not in mid_cache]
+        if need:
+            where = [_wrap_angle(q2_all[a] + 0.5 * np.mod(q2_all[b] - q2_all[a], 2 * np.pi)) for a, b in need]
+            mid_problems, _ = _problems(model, where, structure, rho, devices)
+            for (a, b), p in zip(need, mid_problems):
+                mix = (np.asarray(designs[a].G) + np.asarray(designs[b].G)) / 2
+                mid_cache[a, b] = float(np.max(_eig(p, mix).real)) if np.all(np.isfinite(mix)) else np.nan
+        return np.array([mid_cache[k] for k in pairs])
+
+    def continuity():
+        idx = np.flatnonzero(alive)
+        qa = np.asarray(q2_all)[idx]
+        G_all = np.stack([np.asarray(designs[i].G) for i in idx])
+        left, right = interval_ends(qa)
+        mid_alpha = interval_alpha([(int(idx[a]), int(idx[b])) for a, b in zip(left, right)])
+        cont = schedule_continuity(qa, G_all, cost=np.array([designs[i].cost for i in idx]),
+                                   midpoint_abscissa=mid_alpha, margin=margin)
+        return dataclasses.replace(cont, left=idx[cont.left], right=idx[cont.right]), G_all
+
+    def new_element(q, wrap=True):
+        nonlocal lqr_ok
+        i = len(q2_all)
+        q2_all.append(_wrap_angle(q) if wrap else float(q))  # a redesign keeps its q2 (pi stays pi)
+        new_problem, new_ok = _problems(model, [q2_all[i]], structure, rho, devices)
+        problems.append(new_problem[0])
+        lqr_ok = np.append(lqr_ok, new_ok)
+        for store in (interior, final, designs):
+            store.append(None)
+        alive.append(True)
+        return i
+
+    anchor_q2 = float(q2[anchor])
+    distance = lambda i: abs(_wrap_angle(q2_all[i] - anchor_q2))  # noqa: E731
+    limit = -INTERPOLATION_MARGIN * margin
+    for level in range(1, refine + 1):
+        cont, _ = continuity()
+        bad = np.flatnonzero(~cont.interpolable)
+        if bad.size == 0:
+            break
+        members, far = [], []
+        for j in bad:
+            a, b = int(cont.left[j]), int(cont.right[j])
+            width = np.mod(q2_all[b] - q2_all[a], 2 * np.pi)
+            if not width > REFINE_MIN_WIDTH:  # -pi and pi: one configuration, nothing between them
+                continue
+            parent, other = (a, b) if (distance(a), designs[a].cost) <= (distance(b), designs[b].cost) else (b, a)
+            i = new_element(q2_all[a] + width / 2)
+            candidates = _candidates(interior, final, parent, carry_branch) + [
+                (k + "_other", G) for k, G in _candidates(interior, final, other, carry_branch)]
+            other_of[i] = other
+            info[i] = dict(step=info[parent]["step"], refine_level=level,
+                           refined_from=(float(q2_all[a]), float(q2_all[b])))
+            members.append((i, parent, candidates, final[parent]))
+            if carry_branch and distance(other) > distance(parent):
+                far.append((i, other))
+        if not members:
+            break
+        design_batch(members)
+        done += len(members)
+        if report:
+            report(done, int(np.sum(alive)), f": refinement level {level}, {len(members)} midpoints")
+        # Carry the branch on: the far end of each split interval again, from the midpoint, where the midpoint
+        # and the far end still do not interpolate; kept where the new design does, and on outwards from it.
+        while far:
+            far = [(m, o) for m, o in far if designs[m] is not None and np.isfinite(designs[m].cost)
+                   and not interval_alpha([_ordered(m, o, q2_all)])[0] <= limit]
+            if not far:
+                break
+            redo = []
+            for m, o in far:
+                i = new_element(q2_all[o], wrap=False)
+                info[i] = dict(info[o], refine_level=level, redesigned_from=float(q2_all[m]))
+                redo.append((i, m, _candidates(interior, final, m, True), final[m]))
+            design_batch(redo)
+            done += len(redo)
+            nxt = []
+            for (m, o), (i, *_) in zip(far, redo):
+                if np.isfinite(designs[i].cost) and interval_alpha([_ordered(m, i, q2_all)])[0] <= limit:
+                    alive[o] = False
+                    alive[i] = True
+                    onward = _farther_neighbour(i, alive, q2_all, distance)
+                    if onward is not None:
+                        nxt.append((i, onward))
+                else:
+                    alive[i] = False
+            if report:
+                report(done, int(np.sum(alive)), f": refinement level {level}, {len(redo)} carried on")
+            far = nxt
+
+    for i in range(len(q2_all)):
+        if designs[i] is not None:
+            designs[i] = dataclasses.replace(designs[i], stats={
+                **designs[i].stats, **info[i], "K_full": np.asarray(problems[i].K_full),
+                "lqr_stable": bool(lqr_ok[i])})
+    live = np.flatnonzero(alive)
+    if refine:  # the elements in increasing q2 (the grid and its inserted midpoints)
+        keep = live[np.argsort(np.asarray(q2_all)[live], kind="stable")]
+    else:
+        keep = live
+    cont, G_all = continuity()
     nexts = {int(a): j for j, a in enumerate(cont.left)}
-    for i, d in enumerate(designs):
-        j = nexts.get(i)
+    new_index = {int(old): new for new, old in enumerate(keep)}
+    out_designs = []
+    for i in keep:
+        d = designs[i]
+        j = nexts.get(int(i))
         extra = dict(jump_next=None, switch_next=None, midpoint_abscissa_next=None, interpolable_next=None,
                      next_index=None)
         if j is not None:
             extra = dict(jump_next=float(cont.jump[j]), switch_next=bool(cont.switch[j]),
                          midpoint_abscissa_next=float(cont.midpoint_abscissa[j]),
-                         interpolable_next=bool(cont.interpolable[j]), next_index=int(cont.right[j]))
-        designs[i] = dataclasses.replace(d, stats={**d.stats, **extra, "schedule_wall_time_s": time.perf_counter() - t_all})
-    return stack_designs(designs, grid={"q2": q2})
+                         interpolable_next=bool(cont.interpolable[j]), next_index=new_index[int(cont.right[j])])
+        out_designs.append(dataclasses.replace(
+            d, stats={**d.stats, **extra, "schedule_wall_time_s": time.perf_counter() - t_all}))
+    return stack_designs(out_designs, grid={"q2": np.asarray(q2_all)[keep]})
+
+
+def _ordered(a, b, q2_all):
+    """(a, b) in the order of an interval of `interval_ends` (the one of smaller q2 first, unless across +-pi)."""
+    return (a, b) if np.mod(q2_all[b] - q2_all[a], 2 * np.pi) <= np.pi else (b, a)
+
+
+def _farther_neighbour(i, alive, q2_all, distance):
+    """The live neighbour of element i (in q2 around the circle) farther from the anchor than i, or None."""
+    live = [k for k in range(len(q2_all)) if alive[k] and k != i]
+    if not live:
+        return None
+    ahead = min(live, key=lambda k: np.mod(q2_all[k] - q2_all[i], 2 * np.pi))
+    behind = min(live, key=lambda k: np.mod(q2_all[i] - q2_all[k], 2 * np.pi))
+    out = [k for k in (ahead, behind) if distance(k) > distance(i) + 1e-12]
+    return out[0] if out else None
+
+
+def _candidates(interior, final, nb, certified_first=False):
+    """The neighbour's designs as starts: its interior end point, then its certified gain (the other way round
+    with ``certified_first``: ``carry_branch``, where the certified gain is the one the schedule interpolates)."""
+    pairs = (("continuation", interior[nb]), ("continuation_certified", final[nb]))
+    return [(k, G) for k, G in (pairs[::-1] if certified_first else pairs) if G is not None]
+
+
+def _wrap_angle(q2: float) -> float:
+    """q2 wrapped to [-pi, pi) (host float; an angle already there is returned unchanged)."""
+    q2 = float(q2)
+    return q2 if -np.pi <= q2 < np.pi else float(np.mod(q2 + np.pi, 2 * np.pi) - np.pi)
 
 
 def continuity_of(schedule: Design) -> ScheduleContinuity:

@@ -127,12 +127,15 @@ def _sweep(args) -> int:
 
 def _schedule(args) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
+    from ..batch import is_main_process
     from ._schedule_report import schedule_command
 
     start = time.perf_counter()
-    out = schedule_command(args.out, n_grid=args.grid, quick=args.quick, progress=not args.no_progress)
-    print(f"wrote {out['csv']}, {out['json']}, {out['markdown']} and {len(out['plots'])} figures in "
-          f"{time.perf_counter() - start:.1f} s")
+    out = schedule_command(args.out, n_grid=args.grid, quick=args.quick, progress=not args.no_progress,
+                           multi_model=not args.no_multi_model)
+    if is_main_process():  # process 0 wrote the files; the others only computed
+        print(f"wrote {out['csv']}, {out['json']}, {out['markdown']} and {len(out['plots'])} figures in "
+              f"{time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -172,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                     "is one)")
     sc.add_argument("--quick", action="store_true", help="9 values of q2 and a short multi-model run (smoke run)")
     sc.add_argument("--no-progress", action="store_true", help="no progress output")
+    sc.add_argument("--no-multi-model", action="store_true", help="leave out the multi-model compensator and its "
+                    "sweep beside the schedule")
     add_process_arguments(sc)  # --processes N --process-id I --coordinator HOST:PORT (docs/distributed.md)
     sc.set_defaults(func=_schedule)
     args = parser.parse_args(argv)

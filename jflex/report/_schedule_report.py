@@ -196,10 +196,10 @@ def schedule_command(out_dir: str, n_grid: int = 361, quick: bool = False, progr
     """The body of ``jflex schedule --out DIR``: the schedule, its sweeps, figures and files.
 
     Arguments:
-        out_dir: the output folder (created).
+        out_dir: the output folder (created by process 0, which alone writes in a multi-process run).
         n_grid: odd number of q2 values on [-pi, pi] (`jflex.batch.q2_grid_with_zero`).
         quick: `QUICK_GRID` values and a short multi-model run (smoke use).
-        progress: print progress.
+        progress: print progress (process 0 only).
         params: the arm (default `ArmParams.paper_mu()`).
         multi_model: also design and sweep the multi-model compensator (`MULTI_MODEL_Q2_DEG`).
 
@@ -207,7 +207,7 @@ def schedule_command(out_dir: str, n_grid: int = 361, quick: bool = False, progr
         dict with the paths ``csv``, ``json``, ``markdown``, ``plots``, the ``schedule`` and the ``summary``.
     """
     t0 = time.perf_counter()
-    os.makedirs(out_dir, exist_ok=True)
+    progress = progress and is_main_process()  # one process reports (each computes the same)
     params = ArmParams.paper_mu() if params is None else params
     grid = q2_grid_with_zero(min(n_grid, QUICK_GRID) if quick else n_grid)
     schedule = gain_schedule(params, grid, progress=progress)
@@ -230,6 +230,7 @@ def schedule_command(out_dir: str, n_grid: int = 361, quick: bool = False, progr
     summary = schedule_summary(schedule, sweeps, wall)
 
     def write():
+        os.makedirs(out_dir, exist_ok=True)
         csv_path = write_csv(os.path.join(out_dir, "schedule.csv"), schedule_rows(schedule, own))
         plots = [plot_schedule(os.path.join(out_dir, "schedule.png"), schedule, own),
                  plot_sweep(os.path.join(out_dir, "schedule_sweep.png"), {k: v for k, v in sweeps.items() if v is not None},
