@@ -163,7 +163,7 @@ def test_carried_branch_interpolates_where_the_face_point_does_not(carried, pape
         face = carried.stats[i]["face_G"]
         assert _loop_abscissa(paper_mu_model, (q[i - 1] + q[i]) / 2, (G[i - 1] + face) / 2) > 0
         assert 0 <= carried.cost[i] - carried.stats[i]["face_cost"] <= 1e-4 * carried.cost[i]
-        assert "branch_kept" in carried[i].message
+        assert "on the neighbour's branch" in carried[i].message, carried[i].message
         # Still within the constraints at its own q2.
         assert _loop_abscissa(paper_mu_model, q[i], G[i]) <= -0.01 * (1 - 1e-8)
 

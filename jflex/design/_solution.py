@@ -334,6 +334,11 @@ def describe_event(kind: str, e: dict, formulation: str = "margin") -> list[str]
                 f"{e['starts'] - 1} seeded log-normal perturbations of it, seed {e['seed']}): lowest "
                 f"{word} per start " + ", ".join(f"{c:.6g}" for c in lowest)
                 + f"; kept start {runs[best]['start']} (0: the given start; {_describe_run(runs[best])})"]
+    if kind == "branch_kept":
+        return [f"kept the interior point's end on the neighbour's branch (its gains interpolate with the "
+                f"neighbour's): the active-set phase's point ({word} {e['face_cost']:.6g}, "
+                f"{'certified' if e['face_converged'] else 'not certified'}) moved G by {100 * e['face_move']:.3g} % "
+                f"and its midpoint with the neighbour has abscissa {e['face_midpoint_abscissa']:.3g}"]
     if kind == "continuation":
         return ["rho continuation " + ", ".join(f"{s['rho']:g} (J {s['cost']:.4g})" for s in e["stages"])]
     if kind == "run":
