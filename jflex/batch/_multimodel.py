@@ -56,8 +56,9 @@ BATCH_SOLVER = BarrierNewton(max_iterations=3000)
 BATCH_DEFAULTS = {f.name: getattr(BATCH_SOLVER, f.name) for f in dataclasses.fields(BarrierNewton)}
 
 
-def _batch_solver(solver: BarrierNewton | None, options: dict) -> BarrierNewton:
-    """The `BarrierNewton` of a batched design: ``solver``, or `BATCH_SOLVER` with the keyword options as fields."""
+def _batch_solver(solver: BarrierNewton | None, options: dict, default: BarrierNewton = BATCH_SOLVER) -> BarrierNewton:
+    """The `BarrierNewton` of a batched design: ``solver``, or ``default`` (`BATCH_SOLVER`; `gain_schedule`
+    passes `design_compensator`'s) with the keyword options as fields."""
     if solver is not None:
         if options:
             raise ValueError(f"give solver= or optimiser options {sorted(options)}, not both")
@@ -67,7 +68,7 @@ def _batch_solver(solver: BarrierNewton | None, options: dict) -> BarrierNewton:
     unknown = set(options) - set(BATCH_DEFAULTS)
     if unknown:
         raise ValueError(f"unknown optimiser options: {sorted(unknown)} (known: {sorted(BATCH_DEFAULTS)})")
-    return dataclasses.replace(BATCH_SOLVER, **options)
+    return dataclasses.replace(default, **options)
 
 
 def _problem_at(plant, obs_indices, rho):

@@ -51,6 +51,7 @@ from ..design.solvers import BARRIER_DEFAULTS, loop
 from ..linalg import spectral_abscissa
 from ..model import ArmModel, ArmParams, arm_model, fast_subsystem
 from ._distributed import process_map
+from ._multimodel import _batch_solver
 from ._sharding import batch_map, stack_pytrees
 from ._sweep import check_grid, compensator_start
 
@@ -342,16 +343,6 @@ def interval_midpoints(q2) -> np.ndarray:
 # --------------------------------------------------------------------------- the schedule
 
 
-def _element_solver(solver, options) -> BarrierNewton:
-    if solver is not None:
-        if options:
-            raise ValueError(f"give solver= or optimiser options {sorted(options)}, not both")
-        if not isinstance(solver, BarrierNewton):
-            raise ValueError(f"solver must be a jflex.design.BarrierNewton, got {type(solver).__name__}")
-        return solver
-    return BarrierNewton(**{**BARRIER_DEFAULTS, **options})
-
-
 def _progress_printer(progress):
     if callable(progress):
         return progress
@@ -483,7 +474,7 @@ def gain_schedule(
         raise ValueError(f"unknown optimiser options: {sorted(unknown)} (known: {sorted(known)})")
     start_options = {k: v for k, v in design_options.items() if k in START_OPTIONS}
     barrier_options = {k: v for k, v in design_options.items() if k in BARRIER_DEFAULTS}
-    element_solver = _element_solver(solver, barrier_options)
+    element_solver = _batch_solver(solver, barrier_options, default=BarrierNewton(**BARRIER_DEFAULTS))
     if start is not None and start_options:
         raise ValueError(f"the options {sorted(start_options)} are those of the q2 = 0 start design: "
                          "not with a start given")
