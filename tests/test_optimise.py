@@ -376,6 +376,48 @@ def test_two_phase_model_equals_eager_model(paper_problem, start):
     np.testing.assert_allclose(float(split.f), float(kron.f), rtol=1e-8)
 
 
+def _inaccurate_phi_model(*args):
+    """`phi_model` whose eigen-basis derivatives are declared inaccurate everywhere: every derivative is then
+    its Kronecker fallback (``exact``)."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    m = phi_model(*args)
+    return dataclasses.replace(m, derivatives=lambda G, mu, aux: (*m.derivatives(G, mu, aux)[:3], jnp.asarray(False)))
+
+
+def test_host_fallback_equals_the_fallback_in_the_loop(paper_problem, start):
+    # Where the eigen basis is not accurate the derivatives are the Kronecker fallback's: inside the compiled
+    # loop (a lax.cond, as barrier_newton_run compiles it) or, by default, computed by the host between compiled
+    # calls (BarrierNewton.host_fallback: the loop stops with the state pending, a program of its own completes
+    # it). With every point declared inaccurate, 30 iterations (rejected steps and two changes of mu among them)
+    # must give the same iterates both ways, to 1e-8 relative as in the test above (two compiled programs round
+    # differently, the iterations amplify it; a pending state completed at the wrong point or weight, or left
+    # stale, changes the iterates at order one), and the same as the Kronecker model's whole evaluation. The
+    # host path must have been taken: each accepted step stops a chunk, so 30 iterations take many more than
+    # the one call of 32 they would take otherwise.
+    import jax.numpy as jnp
+
+    obj = Objective(paper_problem, start)
+    mu0 = 1e-2 * ltr_cost(paper_problem, start, check=False)
+    opts = dict(mu_factor=0.2, mu_final=1e-10, inner_tol=1e-9, max_inner=12, max_stages=200)
+    args = (obj, "margin", MARGIN, None)
+    chunks = []
+    host = barrier_newton_host(_inaccurate_phi_model, args, start, mu0,
+                                tuple(sorted(opts.items())) + (("max_iterations", jnp.asarray(30)),),
+                                lambda began, Gs, ran: chunks.append(int(np.sum(ran))))
+    loop = jax.jit(lambda G0, mu0: barrier_newton_run(_inaccurate_phi_model(*args), G0, mu0, max_iterations=30,
+                                                       **opts))(start, mu0)
+    kron = barrier_newton_host(_kron_phi_model, args, start, mu0,
+                                tuple(sorted(opts.items())) + (("max_iterations", jnp.asarray(30)),))
+    assert sum(chunks) == int(host.iterations) == int(loop.iterations) == 30 and len(chunks) >= 15, chunks
+    assert int(host.stage) == int(loop.stage) == int(kron.stage) >= 2
+    for other in (loop, kron):
+        np.testing.assert_allclose(np.asarray(host.G), np.asarray(other.G), rtol=1e-8)
+        np.testing.assert_allclose(float(host.f), float(other.f), rtol=1e-8)
+
+
 # --------------------------------------------------------------------------- the objects behind design_compensator
 
 

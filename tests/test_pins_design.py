@@ -26,14 +26,15 @@ RHO = 1e-6
 LQR_Q = np.diag([0.0, 0.0, 0.0, 0.0, 0.015, 0.0, 0.005, 0.0005])
 LQR_R = np.eye(2)
 
-#: J of today's default bounded designs (README table 18.127 and 18.193), measured from the default call on
-#: one and on two BLAS threads (CI's process has two): (2, 2) 18.1265720 and 18.1265719, 4e-9 apart, so it is
-#: checked to 1e-6 relative (issue 26's "same J"); (1, 3) 18.1928534 and 18.1927740, two certified points of
-#: the pair's face (the margin pair about to coalesce) 4.4e-6 apart, so it is checked to 1e-5 about their
-#: middle. Both are the points of the pair's constraints (`jflex.design.constraints.DEFECTIVE_CONDITION`):
-#: the single-eigenvalue face of the fastest pole, which the phase held before, ended at 18.1112 or 18.1266
-#: depending on rounding (8.5e-4 apart, docs/compensator.md), which these pins flag.
-BOUNDED_J = {(2, 2): 18.1265720, (1, 3): 18.1928137}
+#: J of today's default bounded designs (README table), measured from the default call on one and on two
+#: BLAS threads (CI's process has two): (2, 2) 18.11120430046 and 18.11120430085, so it is checked to 1e-6
+#: relative (issue 26's "same J", and its pinned 18.1112043); (1, 3) 18.1928534 and 18.1928500 (and
+#: 18.1927740 on another build), certified points of the pair's face (the margin pair about to coalesce)
+#: up to 4.4e-6 apart, so it is checked to 1e-5 about their middle. (2, 2)'s three best barrier runs end
+#: within 2e-4 of each other (18.1255, 18.1269, 18.1289): which one the active-set phase finishes from
+#: follows rounding, and the runs that end at 18.1265720 (another certified point, 8.5e-4 higher,
+#: docs/compensator.md) are flagged by this pin.
+BOUNDED_J = {(2, 2): 18.1112043, (1, 3): 18.1928137}
 BOUNDED_J_RTOL = {(2, 2): 1e-6, (1, 3): 1e-5}
 #: J of `jflex reproduce`'s margin-only designs (README table). The margin-only problem has no
 #: minimiser in the valleys found (README): the end point depends on rounding (the default call in a
@@ -186,7 +187,7 @@ def test_independent_full_state_gain_is_the_problems():
 
 @pytest.mark.parametrize("obs", STRUCTURES, ids=IDS)
 def test_default_bounded_design_J(default_designs, obs):
-    """J of the default bounded design: 18.1265720 for (2, 2) within 1e-6 relative, 18.1928137 for (1, 3)
+    """J of the default bounded design: 18.1112043 for (2, 2) within 1e-6 relative, 18.1928137 for (1, 3)
     within 1e-5 (`BOUNDED_J`).
 
     J by scipy from the returned gains (module docstring); the design's own reported cost must agree
@@ -202,8 +203,8 @@ def test_default_bounded_design_J(default_designs, obs):
 @pytest.mark.parametrize("obs", STRUCTURES, ids=IDS)
 def test_default_bounded_design_is_a_feasible_kkt_point(default_designs, obs):
     """The default bounded design is converged: KKT residual <= 1e-6 (the issue's tolerance) by
-    `independent_kkt` (scipy and numpy only; measured 5.1e-9 at the one-thread (2, 2) point and 7.3e-8 for
-    (1, 3), where jflex's own certificate says 7.7e-9 and 6.7e-8), with the margin and the bound the active
+    `independent_kkt` (scipy and numpy only; measured 4.1e-8 at the one-thread (2, 2) point and 5.7e-8 for
+    (1, 3), where jflex's own certificate says 7.8e-8 and 8.2e-8), with the margin and the bound the active
     constraints and both multipliers positive; feasible by numpy's eigenvalues of the independently built
     closed loop (spectral abscissa <= -0.01, every |lambda| <= 1000, to 1e-9 relative: the design sits
     1e-10 inside), and both constraints active there (within 1e-6 relative: the README's minimiser on the

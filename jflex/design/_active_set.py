@@ -293,6 +293,7 @@ class _FaceState(eqx.Module):
     accepted: Array
     done: Array
     stalled: Array
+    fresh: Array  # the start not yet projected and evaluated: the first step does it (see init)
 
 
 #: The face stationarity at which `face_newton` stops (a tenth of `jflex.design.KKT_TOLERANCE`).
@@ -332,6 +333,10 @@ class FaceNewton(AbstractDesignSolver):
         initial_radius: the trust radius of the first step (relative coordinates).
         min_radius: below it the region has collapsed (the run stops, ``stalled``).
         update: the acceptance and radius update (`jflex.linalg.TrustRegionUpdate`).
+
+    Unlike `jflex.design.BarrierNewton`, the face method keeps the Kronecker fallback of J's derivatives in
+    its compiled loop: it accepts a trial point on J itself, which is the fallback's where the eigen basis
+    is not accurate (near a coalescing pair, where the faces run), so the fallback cannot wait for the host.
     """
 
     max_iterations: Any = ACTIVE_SET_MAX_ITERATIONS
@@ -352,31 +357,41 @@ class FaceNewton(AbstractDesignSolver):
         return eqx.tree_at(lambda s: s.max_iterations, self, jnp.asarray(self.max_iterations))
 
     def init(self, objective, G0):
+        # No projection and no evaluation here: the first step projects G0 onto the face and evaluates it
+        # through the loop's own calls (one copy of each in the compiled loop, no program of its own).
         problem, margin, bound, active = objective.problem, objective.margin, objective.bound, objective.active
-        G0, _ = project_onto_face(problem, G0, margin, bound, active)
-        point0 = face_point(problem, G0, margin, bound, active)
-        return _FaceState(point0, jnp.asarray(self.initial_radius), jnp.asarray(0), jnp.asarray(0),
-                          _converged(point0, self.tol), jnp.asarray(False))
+        G0 = jnp.asarray(G0)
+        shapes = jax.eval_shape(lambda G: face_point(problem, G, margin, bound, active, skip_fallback=True), G0)
+        point0 = eqx.tree_at(lambda p: p.G, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes), G0)
+        false = jnp.asarray(False)
+        return _FaceState(point0, jnp.asarray(self.initial_radius), jnp.asarray(0), jnp.asarray(0), false, false,
+                          jnp.asarray(True))
 
     def step(self, objective, st):
         problem, margin, bound, active = objective.problem, objective.margin, objective.bound, objective.active
-        pt = st.point
+        pt, fresh = st.point, st.fresh
         red = reduce_to_face(pt)
-        y = trust_region_step(red.g, red.H, st.radius)
+        y = jnp.where(fresh, 0.0, trust_region_step(red.g, red.H, st.radius))
         predicted = -(red.g @ y + 0.5 * y @ red.H @ y)
         trial, _ = project_onto_face(problem, pt.G * (1.0 + (red.Z @ y).reshape(pt.G.shape)), margin, bound, active)
         feasible = _feasible(problem, trial, margin, bound, active)
         new = face_point(problem, trial, margin, bound, active, skip_fallback=~feasible)
         ratio, in_noise = self.update.ratio(pt.J, new.J, predicted)
         accept = feasible & jnp.isfinite(new.J) & (new.J > 0) & self.update.accept(pt.J, new.J, ratio, in_noise)
-        radius = self.update.radius(st.radius, ratio, accept, jnp.linalg.norm(y))
+        # The first step takes the projected start as it is (feasible or not: the face's own start).
+        accept = accept | fresh
+        radius = jnp.where(fresh, st.radius, self.update.radius(st.radius, ratio, accept, jnp.linalg.norm(y)))
         point = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, pt)
-        stalled = radius < self.min_radius
-        return _FaceState(point, radius, st.iterations + 1, st.accepted + accept,
-                          _converged(point, self.tol) | stalled, stalled)
+        stalled = (radius < self.min_radius) & ~fresh
+        return _FaceState(point, radius, st.iterations + jnp.where(fresh, 0, 1),
+                          st.accepted + (accept & ~fresh), _converged(point, self.tol) | stalled, stalled,
+                          jnp.asarray(False))
 
     def terminate(self, objective, st):
-        return st.done | (st.iterations >= self.max_iterations)
+        return (st.done | (st.iterations >= self.max_iterations)) & ~st.fresh
+
+    def is_iteration(self, objective, st):
+        return ~st.fresh
 
     def postprocess(self, objective, st):
         red = _reduce_jit(st.point)

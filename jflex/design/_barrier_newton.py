@@ -16,6 +16,8 @@ inside a compiled batch (`jflex.batch`).
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Any, ClassVar
 
 import equinox as eqx
@@ -29,7 +31,8 @@ from ..linalg import trust_region_step_eigh as _trust_region_step_eigh
 from ._constraints import SpectralConstraints
 from ._iterate import AbstractDesignSolver, SolverOutcome, iterative_solve, loop
 from ._ltr import LTRProblem, closed_loop, ltr_cost
-from ._ltr_derivatives import cayley_transform, derivatives, eigen_factor, term_derivatives, term_values
+from ._ltr_derivatives import (cayley_transform, derivatives, eigen_factor, eigen_term_derivatives,
+                               kron_derivatives, term_values)
 
 #: The interior point's acceptance and radius update: accept at ratio > 1e-4 (or within 100 eps |phi|
 #: of stationarity), shrink to a quarter of min(|p|, radius) below 0.25, double (at most 10) above 0.75.
@@ -134,17 +137,29 @@ class _Model(eqx.Module):
     """A model of phi evaluated in two phases (see `_trust_region_loop`).
 
     ``value(G, mu) -> (phi, aux)``, phi = inf where infeasible, and
-    ``derivatives(G, mu, aux) -> (phi, gradient, Hessian (k, k))``, the value
-    repeated (the second phase may recompute it more accurately). Calling the
-    model runs both.
+    ``derivatives(G, mu, aux) -> (phi, gradient, Hessian (k, k), accurate)``, the
+    value repeated (the second phase may recompute it more accurately). Where
+    ``accurate`` is False (the eigen basis of the closed forms was not accurate
+    at G) the derivatives are those of ``exact(G, mu) -> (phi, gradient,
+    Hessian)`` (the Kronecker solves), which the loop computes itself
+    (`complete`) or leaves to the host (``host_fallback``). Calling the model
+    runs both phases and the fallback.
     """
 
     value: Any = eqx.field(static=True)
     derivatives: Any = eqx.field(static=True)
+    exact: Any = eqx.field(static=True, default=None)
+
+    def complete(self, G, mu, aux):
+        """(phi, gradient, Hessian) at G: the second phase, or ``exact`` where it is not accurate."""
+        f, g, H, accurate = self.derivatives(G, mu, aux)
+        if self.exact is None:
+            return f, g, H
+        return jax.lax.cond(accurate, lambda: (f, g, H), lambda: self.exact(G, mu))
 
     def __call__(self, G, mu):
         f, aux = self.value(G, mu)
-        return self.derivatives(G, mu, aux)
+        return self.complete(G, mu, aux)
 
 
 def _as_model(model) -> _Model:
@@ -159,7 +174,7 @@ def _as_model(model) -> _Model:
     def derivatives(G, mu, aux):
         # The whole evaluation was made at the weight aux[1]: reused at that weight, redone at another.
         out, at = aux
-        return jax.lax.cond(mu == at, lambda: out, lambda: model(G, mu))
+        return (*jax.lax.cond(mu == at, lambda: out, lambda: model(G, mu)), jnp.asarray(True))
 
     return _Model(value, derivatives)
 
@@ -176,7 +191,7 @@ def terms_model(evaluate) -> _Model:
         ok, (f, g, H), barriers = parts
         for b, gb, Hb in barriers:
             f, g, H = f + mu * b, g + mu * gb, H + mu * Hb
-        return jnp.where(ok & jnp.isfinite(f), f, jnp.inf), g, H
+        return jnp.where(ok & jnp.isfinite(f), f, jnp.inf), g, H, jnp.asarray(True)
 
     def value(G, mu):
         parts = evaluate(G)
@@ -185,15 +200,21 @@ def terms_model(evaluate) -> _Model:
     return _Model(value, lambda G, mu, parts: combine(parts, mu))
 
 
-def mu_free_model(model) -> _Model:
+def mu_free_model(model, exact=None) -> _Model:
     """The `_Model` of a model(G, mu) that does not read mu (a stabilisation stage's function): evaluated whole
-    in the first phase and reused at any weight."""
+    in the first phase and reused at any weight.
+
+    With ``exact`` (G -> (phi, gradient, Hessian), the Kronecker fallback), ``model`` returns (phi, gradient,
+    Hessian, accurate) in the eigen basis (see `_Model`).
+    """
 
     def value(G, mu):
         out = model(G, mu)
         return out[0], out
 
-    return _Model(value, lambda G, mu, out: out)
+    if exact is None:
+        return _Model(value, lambda G, mu, out: (*out, jnp.asarray(True)))
+    return _Model(value, lambda G, mu, out: out, lambda G, mu: exact(G))
 
 
 def phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
@@ -229,16 +250,24 @@ def phi_model(obj, formulation, margin, max_pole_magnitude, solver="auto"):
         first = term_values(obj.problem, Gs, terms, factor)
         return phi_of(first.values, mu, ok), (Gs, factor, ok, first)
 
-    def derivatives_of(G, mu, aux):
-        Gs, factor, ok, first = aux
-        parts = first if solver == "kron" else term_derivatives(obj.problem, Gs, terms, factor, first,
-                                                                solver=solver, skip_fallback=~ok)
+    def combine(parts, mu, ok):
         (f, g, H), *barriers = parts
         for _, gb, Hb in barriers:
             g, H = g + mu * gb, H + mu * Hb
         return phi_of(tuple(v for v, _, _ in parts), mu, ok), g, H
 
-    return _Model(value, derivatives_of)
+    def derivatives_of(G, mu, aux):
+        Gs, factor, ok, first = aux
+        if solver == "kron":
+            return (*combine(first, mu, ok), jnp.asarray(True))
+        parts, accurate = eigen_term_derivatives(obj.problem, Gs, terms, factor, first)
+        # At an infeasible point (value inf, never taken) the eigen-basis result stands.
+        return (*combine(parts, mu, ok), accurate | ~ok | (solver == "eig"))
+
+    def exact(G, mu):
+        return combine(kron_derivatives(obj.problem, G, terms), mu, jnp.asarray(True))
+
+    return _Model(value, derivatives_of, None if solver == "kron" else exact)
 
 
 # --------------------------------------------------------------------------- trust-region Newton
@@ -268,10 +297,11 @@ class _TRState(eqx.Module):
     eigh: tuple  # (e, V) of the Hessian in the coordinates G / scale
     aux: Any  # the model's first phase at G (independent of mu): the derivatives at a new mu reuse it
     fresh: Array  # phi and its derivatives not yet evaluated: the first step evaluates them (see init)
+    pending: Array  # the derivatives at G are not accurate: the host completes them (``host_fallback``)
 
 
 def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_iterations, max_stages,
-                       update=None):
+                       update=None, host_fallback=False):
     """(init, cond, body) of the interior-point / trust-region Newton loop on phi(G, mu).
 
     ``model(G, mu)`` returns (phi, grad phi, Hessian of phi as a (k, k) matrix),
@@ -286,6 +316,11 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
     not counted as an iteration), so the compiled loop holds one copy of each
     phase and no program of its own for the start. Under vmap the conditionals
     become selects and every phase is computed.
+
+    Where the model's second phase is not accurate (`_Model`), its fallback is computed in the loop, or,
+    with ``host_fallback``, the loop stops with ``pending`` set and `complete_pending` (a program of its
+    own, compiled only when needed) completes the state before the loop goes on: the compiled loop then
+    holds no Kronecker solve. Both give the same iterates.
 
     The step is the exact trust-region step of the scaled model; its acceptance and the radius
     update are ``update`` (`jflex.linalg.TrustRegionUpdate`, default `INTERIOR_UPDATE`). `BarrierNewton`
@@ -309,13 +344,13 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
             G=G0, f=jnp.asarray(jnp.inf, G0.dtype), g=jnp.zeros_like(G0), H=eye, mu=jnp.asarray(mu0),
             radius=jnp.asarray(1.0), scale=rescale(G0), stage_iter=jnp.asarray(0), iterations=jnp.asarray(0),
             stage=jnp.asarray(0), stationarity=jnp.asarray(jnp.inf), stalled=jnp.asarray(False),
-            eigh=(jnp.ones(k, G0.dtype), eye), fresh=jnp.asarray(True),
+            eigh=(jnp.ones(k, G0.dtype), eye), fresh=jnp.asarray(True), pending=jnp.asarray(False),
             aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(model.value, G0, mu0)[1]),
         )
 
     def cond(st):
         done = (st.stage >= max_stages) | (st.iterations >= max_iterations) | (~jnp.isfinite(st.f) & ~st.fresh)
-        return ~done | st.fresh
+        return (~done | st.fresh) & ~st.pending
 
     def body(st):
         f = st.f
@@ -347,8 +382,14 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
         next_stage = jnp.where(stage_done, jnp.where(last_stage | stalled, max_stages, st.stage + 1), st.stage)
         # One derivative evaluation per iteration, at the new iterate and the new weight (the first phase does
         # not depend on mu); under vmap the cond becomes a select and it is made at every iteration.
-        f_cur, g_cur, H_cur = jax.lax.cond(taken | new_mu, lambda: model.derivatives(G, next_mu, aux_at_G),
-                                           lambda: (f, st.g, st.H))
+        if host_fallback:
+            f_cur, g_cur, H_cur, accurate = jax.lax.cond(
+                taken | new_mu, lambda: model.derivatives(G, next_mu, aux_at_G),
+                lambda: (f, st.g, st.H, jnp.asarray(True)))
+        else:
+            f_cur, g_cur, H_cur = jax.lax.cond(taken | new_mu, lambda: model.complete(G, next_mu, aux_at_G),
+                                               lambda: (f, st.g, st.H))
+            accurate = jnp.asarray(True)
         scale = jnp.where(stage_done, rescale(G), st.scale)
         eigh = jax.lax.cond(accept | stage_done | fresh, lambda: _scaled_eigh(H_cur, scale), lambda: st.eigh)
         return _TRState(
@@ -367,9 +408,18 @@ def _trust_region_loop(model, *, mu_factor, mu_final, inner_tol, max_inner, max_
             eigh=eigh,
             aux=aux_at_G,
             fresh=jnp.asarray(False),
+            pending=~accurate,
         )
 
     return init, cond, body
+
+
+def complete_pending(model, st: _TRState) -> _TRState:
+    """The state of `_trust_region_loop` with its pending derivatives computed by the model's fallback
+    (``exact``) at (G, mu), and the eigendecomposition of the scaled Hessian that goes with them."""
+    f, g, H = _as_model(model).exact(st.G, st.mu)
+    return eqx.tree_at(lambda s: (s.f, s.g, s.H, s.eigh, s.pending), st,
+                       (f, g, H, _scaled_eigh(H, st.scale), jnp.asarray(False)))
 
 
 def sum_models(models) -> _Model:
@@ -387,9 +437,14 @@ def sum_models(models) -> _Model:
 
     def derivatives(G, mu, auxes):
         parts = [m.derivatives(G, mu, aux) for m, aux in zip(models, auxes)]
+        accurate = functools.reduce(jnp.logical_and, [x[3] for x in parts])
+        return (*(sum(x[i] for x in parts) for i in range(3)), accurate)
+
+    def exact(G, mu):
+        parts = [m.exact(G, mu) if m.exact is not None else m(G, mu) for m in models]
         return tuple(sum(x[i] for x in parts) for i in range(3))
 
-    return _Model(value, derivatives)
+    return _Model(value, derivatives, exact if any(m.exact is not None for m in models) else None)
 
 
 
@@ -431,6 +486,10 @@ class BarrierNewton(AbstractDesignSolver):
         max_iterations: iterations of the run at most.
         max_stages: stages at most.
         update: the acceptance and radius update (`jflex.linalg.TrustRegionUpdate`).
+        host_fallback: where the eigen basis of the derivatives is not accurate, leave their Kronecker
+            fallback to a program of its own, called from the host between compiled calls (`resume`), so
+            that the compiled loop does not hold it (about half its compilation); False: in the loop, as
+            `jflex.design.solvers.loop` needs under jit or vmap (`self_contained`).
     """
 
     mu0: float = 1e-4
@@ -441,6 +500,7 @@ class BarrierNewton(AbstractDesignSolver):
     max_iterations: Any = 1500
     max_stages: int = 200
     update: TrustRegionUpdate = INTERIOR_UPDATE
+    host_fallback: bool = eqx.field(static=True, default=True)
     driver: ClassVar[str] = "chunks"
     name: ClassVar[str] = "barrier-newton"
 
@@ -456,7 +516,7 @@ class BarrierNewton(AbstractDesignSolver):
         """The options as the loop takes them."""
         return dict(mu_factor=self.mu_factor, mu_final=self.mu_final, inner_tol=self.inner_tol,
                     max_inner=self.max_inner, max_iterations=self.max_iterations, max_stages=self.max_stages,
-                    update=self.update)
+                    update=self.update, host_fallback=self.host_fallback)
 
     def compiled(self):
         # Arrays, so that a new budget or barrier weight does not recompile (mu0 is not read by the loop).
@@ -478,6 +538,12 @@ class BarrierNewton(AbstractDesignSolver):
     def is_iteration(self, objective, state):
         return ~state.fresh  # the first step evaluates phi and its derivatives at G0 (`_trust_region_loop`)
 
+    def self_contained(self):
+        return dataclasses.replace(self, host_fallback=False) if self.host_fallback else self
+
+    def resume(self, objective, state):
+        return _complete_pending(objective, state) if bool(state.pending) else None
+
     def postprocess(self, objective, state):
         limit = int(state.iterations) >= int(self.max_iterations)
         result = "nonfinite" if not np.isfinite(float(state.f)) and not bool(state.stalled) else None
@@ -493,6 +559,11 @@ class BarrierNewton(AbstractDesignSolver):
         """The `BarrierObjective` of ``problem`` from G0 (mu = mu0 J(G0))."""
         mu0 = self.mu0 * ltr_cost(problem, G0, check=False)
         return BarrierObjective(Objective(problem, jnp.asarray(G0)), mu0, formulation, constraints)
+
+
+@eqx.filter_jit
+def _complete_pending(objective, state):
+    return complete_pending(objective.model(), state)
 
 
 def barrier_newton_run(model, G0, mu0, **loop_options):

@@ -11,6 +11,10 @@ and a class attribute ``driver`` that says how `iterative_solve` runs it: ``"whi
 one compiled `lax.while_loop`), ``"chunks"`` (compiled chunks of `HOST_LOOP_CHUNK` iterations driven from
 Python, so that the iterates can be timed and a new problem of the same shapes does not recompile) or
 ``"host"`` (a Python loop of steps, each compiled or not: the solvers whose step needs host decisions).
+A compiled loop may stop to let the host finish what it left out of the compiled program (the rare
+Kronecker fallback of the derivatives, see `jflex.design.BarrierNewton`): ``resume(objective, state)``
+returns the state to go on from, or None where the run is over; `loop` (inside jit or vmap, no host)
+runs the solver's ``self_contained()`` form instead.
 The objective is a pytree the solver knows how to read (the problem, the constraints, the barrier weight).
 """
 
@@ -80,21 +84,41 @@ class AbstractDesignSolver(eqx.Module):
         only evaluates its start says False there."""
         return True
 
+    def resume(self, objective, state):
+        """Where the compiled loop stopped for the host (module docstring): the state to go on from; None
+        where the run is over (the default: no solver stops for the host unless it says so)."""
+        return None
+
+    def self_contained(self) -> AbstractDesignSolver:
+        """The solver as it runs without a host (`loop`): one that never needs `resume`."""
+        return self
+
     def compiled(self) -> AbstractDesignSolver:
         """The solver as the compiled drivers see it (e.g. an iteration limit made an array, so that a new
         limit does not recompile)."""
         return self
 
 
-def loop(solver: AbstractDesignSolver, objective, G0):
-    """The solver's loop as a `lax.while_loop` (inside jit, vmap or `lax.map`): the final state."""
+def _while_loop(solver, objective, st):
     return jax.lax.while_loop(lambda st: ~solver.terminate(objective, st),
-                              lambda st: solver.step(objective, st), solver.init(objective, G0))
+                              lambda st: solver.step(objective, st), st)
+
+
+def loop(solver: AbstractDesignSolver, objective, G0):
+    """The solver's loop as a `lax.while_loop` (inside jit, vmap or `lax.map`): the final state of its
+    ``self_contained()`` form."""
+    solver = solver.self_contained()
+    return _while_loop(solver, objective, solver.init(objective, G0))
 
 
 @eqx.filter_jit
-def _while(solver, objective, G0):
-    return loop(solver, objective, G0)
+def _init(solver, objective, G0):
+    return solver.init(objective, G0)
+
+
+@eqx.filter_jit
+def _while(solver, objective, st):
+    return _while_loop(solver, objective, st)
 
 
 @eqx.filter_jit
@@ -136,14 +160,22 @@ def iterative_solve(solver: AbstractDesignSolver, objective, G0, *, on_chunk=Non
     """
     compiled = solver.compiled()
     if solver.driver == "while":
-        st = _while(compiled, objective, G0)
+        st = _init(compiled, objective, G0)
+        while st is not None:
+            last = st = _while(compiled, objective, st)
+            st = compiled.resume(objective, st)
+        st = last
     elif solver.driver == "chunks":
         st, go = _chunks_init(compiled, objective, G0)
-        while bool(go):
-            began = time.perf_counter()
-            st, go, Gs, ran = _chunk(compiled, objective, st, chunk)
-            if on_chunk is not None:
-                on_chunk(began, Gs, ran)
+        while st is not None:
+            while bool(go):
+                began = time.perf_counter()
+                st, go, Gs, ran = _chunk(compiled, objective, st, chunk)
+                if on_chunk is not None:
+                    on_chunk(began, Gs, ran)
+            last, st = st, compiled.resume(objective, st)
+            go = True
+        st = last
     elif solver.driver == "host":
         st = solver.init(objective, G0)
         while not bool(solver.terminate(objective, st)):

@@ -51,7 +51,9 @@ with L_s^{-1}(W) the X solving A_s X + X A_s^T + W = 0 and L_s^{-T}(W) that of
 A_s^T X + X A_s + W = 0. With ``solver="auto"`` the eigen-basis result is used
 unless its refined residual is above `EIGEN_RESIDUAL_TOLERANCE` or the
 eigenvector matrix is numerically singular (a nearly defective A_c), and the
-Kronecker one otherwise (a `lax.cond`: under vmap both are computed).
+Kronecker one otherwise (a `lax.cond`: under vmap both are computed). A compiled loop that must stay
+small takes the eigen-basis result and its accuracy flag (`eigen_term_derivatives`) and leaves
+`kron_derivatives` to a program of its own (`jflex.design.BarrierNewton`'s ``host_fallback``).
 
 The terms of one loop share the eigenvectors, so their equations are solved in
 one stacked pass (`eig_solve_stacked`: the primal equations of every term at
@@ -391,10 +393,6 @@ def _check_terms(terms):
         raise ValueError(f"term kinds must be 'cost', 'log_trace' or 'cayley_log_trace', got {[k for k, _ in terms]}")
 
 
-def _by_kron(problem, G, terms):
-    return tuple(_KRON_TERMS[kind](problem, G, parameter) for kind, parameter in terms)
-
-
 class TermValues(NamedTuple):
     """The first phase of `derivatives`: the terms' values in the eigen basis, and what the second phase reuses."""
 
@@ -433,6 +431,56 @@ def term_values(
     return TermValues(values, residual, (preps, X, F, lam, A_t))
 
 
+def eigen_term_derivatives(
+    problem: LTRProblem,
+    G: Float[Array, "p q"],
+    terms: tuple[tuple[str, float], ...],
+    factor: EigenFactor,
+    first: TermValues,
+) -> tuple[tuple, Array]:
+    """The second phase of `derivatives` in the eigen basis only, and whether that basis was accurate.
+
+    Arguments:
+        problem, G, terms, factor: those given to `term_values`.
+        first: its result.
+
+    Returns:
+        (one (value, gradient of the shape of G, Hessian (p q, p q)) per term, accurate): ``accurate`` is
+        False where a residual of either phase exceeds `EIGEN_RESIDUAL_TOLERANCE` or the eigenvector matrix
+        is numerically singular, where "auto" takes `kron_derivatives` instead. A compiled loop that must
+        stay small leaves that fallback to its caller (see `jflex.design.BarrierNewton`'s ``host_fallback``).
+    """
+    preps, X, F, lam, A_t = first.aux
+    kinds = [_EIG_TERMS[kind] for kind, _ in terms]
+    V, W = factor.V, factor.Vinv
+    Q_s = jnp.stack([t.adjoint(problem, prep) for t, prep in zip(kinds, preps)])
+    S, residual_S, _ = eig_solve_stacked(V, W, Q_s, lam, A_t, transpose=True)
+    tangents = [t.tangent(problem, prep, S[k]) for k, (t, prep) in enumerate(zip(kinds, preps))]
+    B_t, C_t, U = (jnp.stack([tg[i] for tg in tangents]) for i in range(3))
+    XCt = X @ jnp.swapaxes(C_t, -1, -2)
+    g = 2.0 * jnp.einsum("kni,knj->kij", U, XCt)
+    H = jax.vmap(_pair_hessian)(jnp.einsum("ij,kjl->kil", W, B_t), jnp.einsum("ij,kjl->kil", W, XCt),
+                                jnp.einsum("ji,kjl->kil", V, U), jnp.einsum("ji,klj->kil", V, C_t), F)
+    out = tuple((first.values[k], *t.finish(problem, preps[k], X[k], S[k], g[k], H[k]))
+                for k, t in enumerate(kinds))
+    residual = jnp.maximum(first.residual, residual_S)
+    accurate = (residual <= EIGEN_RESIDUAL_TOLERANCE) & (eigenvector_condition(factor) <= EIGENVECTOR_CONDITION_LIMIT)
+    return out, accurate
+
+
+def kron_derivatives(problem: LTRProblem, G: Float[Array, "p q"], terms: tuple[tuple[str, float], ...]) -> tuple:
+    """The terms of `derivatives` by the Kronecker solves (``solver="kron"``, the fallback of "auto").
+
+    Arguments:
+        problem, G, terms: as in `derivatives`.
+
+    Returns:
+        One (value, gradient of the shape of G, Hessian (p q, p q)) per term.
+    """
+    _check_terms(terms)
+    return tuple(_KRON_TERMS[kind](problem, G, parameter) for kind, parameter in terms)
+
+
 def term_derivatives(
     problem: LTRProblem,
     G: Float[Array, "p q"],
@@ -448,9 +496,8 @@ def term_derivatives(
     Arguments:
         problem, G, terms, factor: those given to `term_values`.
         first: its result.
-        solver: "auto" (the Kronecker solves, values included, where a residual
-            of either phase exceeds `EIGEN_RESIDUAL_TOLERANCE` or the eigenvector
-            matrix is numerically singular) or "eig".
+        solver: "auto" (`kron_derivatives`, values included, where `eigen_term_derivatives` says the eigen
+            basis is not accurate) or "eig".
         skip_fallback: as in `derivatives`.
 
     Returns:
@@ -458,24 +505,10 @@ def term_derivatives(
     """
     if solver not in ("auto", "eig"):
         raise ValueError(f"solver must be 'auto' or 'eig' here, got {solver!r}")
-    preps, X, F, lam, A_t = first.aux
-    kinds = [_EIG_TERMS[kind] for kind, _ in terms]
-    V, W = factor.V, factor.Vinv
-    Q_s = jnp.stack([t.adjoint(problem, prep) for t, prep in zip(kinds, preps)])
-    S, residual_S, _ = eig_solve_stacked(V, W, Q_s, lam, A_t, transpose=True)
-    tangents = [t.tangent(problem, prep, S[k]) for k, (t, prep) in enumerate(zip(kinds, preps))]
-    B_t, C_t, U = (jnp.stack([tg[i] for tg in tangents]) for i in range(3))
-    XCt = X @ jnp.swapaxes(C_t, -1, -2)
-    g = 2.0 * jnp.einsum("kni,knj->kij", U, XCt)
-    H = jax.vmap(_pair_hessian)(jnp.einsum("ij,kjl->kil", W, B_t), jnp.einsum("ij,kjl->kil", W, XCt),
-                                jnp.einsum("ji,kjl->kil", V, U), jnp.einsum("ji,klj->kil", V, C_t), F)
-    out = tuple((first.values[k], *t.finish(problem, preps[k], X[k], S[k], g[k], H[k]))
-                for k, t in enumerate(kinds))
+    out, accurate = eigen_term_derivatives(problem, G, terms, factor, first)
     if solver == "eig":
         return out
-    residual = jnp.maximum(first.residual, residual_S)
-    accurate = (residual <= EIGEN_RESIDUAL_TOLERANCE) & (eigenvector_condition(factor) <= EIGENVECTOR_CONDITION_LIMIT)
-    return jax.lax.cond(accurate | skip_fallback, lambda: out, lambda: _by_kron(problem, G, terms))
+    return jax.lax.cond(accurate | skip_fallback, lambda: out, lambda: kron_derivatives(problem, G, terms))
 
 
 @eqx.filter_jit
@@ -515,7 +548,7 @@ def derivatives(
     _check_solver(solver)
     _check_terms(terms)
     if solver == "kron":
-        return _by_kron(problem, G, terms)
+        return kron_derivatives(problem, G, terms)
     factor = eigen_factor(closed_loop(problem, G)) if factor is None else factor
     first = term_values(problem, G, terms, factor)
     return term_derivatives(problem, G, terms, factor, first, solver=solver, skip_fallback=skip_fallback)

@@ -474,7 +474,9 @@ def design_compensator(
             a constraint whose multiplier ended negative on a nearly stationary
             face (`RELEASE_STATIONARITY`) is dropped, one that
             became active is added, a face whose trust region collapsed with
-            nothing to change is restarted once, and a margin eigenvalue about to coalesce
+            nothing to change is restarted from its end point while each restart lowers
+            its stationarity tenfold (a restart that ends less stationary is undone), and a margin
+            eigenvalue about to coalesce
             with another (condition number above `DEFECTIVE_CONDITION`, where
             the face method stalls) is replaced by the pair's cluster
             constraints (`jflex.design.constraints.PAIR_CONSTRAINTS`), and likewise a

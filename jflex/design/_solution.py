@@ -290,6 +290,8 @@ def _describe_round(r):
     if "error" in r:
         return f"face of {', '.join(r['active'])} not run: {r['error']}"
     text = f"face of {', '.join(r['active'])}: {r['iterations']} iterations, stationarity {r['stationarity']:.2e}"
+    if r.get("reverted"):
+        return text + " (a restart, less stationary than the run it restarted: undone)"
     negative = [name for name, nu in r["multipliers"].items() if nu < 0]
     if r["stationarity"] <= r.get("face_tolerance", 1e-7) and negative:
         return text + f" with a negative multiplier ({', '.join(negative)}: released)"

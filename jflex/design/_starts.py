@@ -18,7 +18,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ..linalg import spectral_abscissa
 from ._barrier_newton import barrier_newton_host, _eigvals, _factor_below, mu_free_model, sum_models
 from ._ltr import LTRProblem, _check_gain, closed_loop
-from ._ltr_derivatives import derivatives
+from ._ltr_derivatives import eigen_term_derivatives, kron_derivatives, term_values
 
 
 
@@ -183,13 +183,17 @@ def _stabilise_model(problems, c, r=None):
         factor, ok = _factor_below(problem, G, c)
         if r is not None:
             ok = ok & (jnp.max(jnp.abs(factor.lam)) < r)
+        parts, accurate = eigen_term_derivatives(problem, G, terms, factor, term_values(problem, G, terms, factor))
+        b, g, H = (sum(x[i] for x in parts) for i in range(3))
         # At an infeasible trial point the derivatives are never used (its value is inf: rejected), and the
         # eigen-basis result is taken as it is (no Kronecker fallback there).
-        parts = derivatives(problem, G, terms, factor=factor, skip_fallback=~ok)
-        b, g, H = (sum(x[i] for x in parts) for i in range(3))
-        return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H
+        return jnp.where(ok & jnp.isfinite(b), b, jnp.inf), g, H, accurate | ~ok
 
-    return sum_models([mu_free_model(functools.partial(one, p)) for p in problems])
+    def exact(problem, G):  # the Kronecker fallback, at a feasible G
+        b, g, H = (sum(x[i] for x in kron_derivatives(problem, G, terms)) for i in range(3))
+        return jnp.where(jnp.isfinite(b), b, jnp.inf), g, H
+
+    return sum_models([mu_free_model(functools.partial(one, p), functools.partial(exact, p)) for p in problems])
 
 
 

@@ -31,7 +31,8 @@ import numpy as np
 
 from ._active_set import FaceNewton, face_newton
 from ._barrier_newton import BarrierNewton, _eigvals
-from ._constraints import CLUSTER_FORMS, CONSTRAINTS, DEFECTIVE_CONDITION, SpectralConstraints
+from ._constraints import (CLUSTER_FORMS, CONSTRAINTS, DEFECTIVE_CONDITION, FAST_PAIR_CONSTRAINTS, SpectralConstraints,
+                           is_closed_pair)
 from ._iterate import AbstractDesignSolver, SolverOutcome
 from ._ltr import closed_loop, ltr_cost, ltr_problem
 from ._starts import START_SPREAD, _perturbations
@@ -248,9 +249,10 @@ class ActiveSet(eqx.Module):
     are held as equalities by ``face`` (`jflex.design.FaceNewton`), in up to ``rounds`` rounds: after a
     round that did not converge, a constraint whose multiplier ended negative on a nearly stationary face
     (stationarity <= ``release_stationarity``) is dropped, one that became active is added, a face whose
-    trust region collapsed with nothing to change is restarted once, and an eigenvalue about to coalesce
-    with another (condition number above ``defective_condition``) is replaced by its pair's cluster
-    constraints. The face's end point is kept if J is not higher.
+    trust region collapsed with nothing to change is restarted from its end point while each restart
+    lowers its stationarity tenfold, and an eigenvalue about to coalesce with another (condition number
+    above ``defective_condition``, and the two a conjugate or a real pair) is replaced by its pair's
+    cluster constraints. The face's end point is kept if J is not higher.
 
     Fields:
         solver: the solver or strategy before the phase.
@@ -290,7 +292,7 @@ class ActiveSet(eqx.Module):
         if not active:
             return G, 0, dict(rounds=[], active_tol=self.active_tol)
         cost_before = float(ltr_cost(problem, G, check=False))
-        rounds, point, iterations, restarted = [], G, 0, False
+        rounds, point, iterations, restarted = [], G, 0, np.inf
         for _ in range(self.rounds):
             try:
                 face = face_newton(problem, point, margin=margin, max_pole_magnitude=bound, active=active,
@@ -303,6 +305,10 @@ class ActiveSet(eqx.Module):
                                multipliers=face.multipliers, iterations=face.iterations, stalled=face.stalled,
                                eigenvalue_condition=face.eigenvalue_condition, wall_time_s=face.wall_time_s,
                                face_tolerance=self.face.tol, defective_condition=self.defective_condition))
+            if face.stationarity > restarted:
+                # A restart that ended less stationary than the run it restarted: that run's end point stands.
+                rounds[-1]["reverted"] = True
+                break
             point = face.G
             if face.converged:
                 break
@@ -313,26 +319,33 @@ class ActiveSet(eqx.Module):
             # during the descent); a constraint is released only where the face is nearly stationary.
             released = face.stationarity <= self.release_stationarity
             keep = {name for name in active if face.multipliers[name] >= 0 or not released}
+            ev = np.asarray(_eigvals(closed_loop(problem, point)))
             for single, cluster in CLUSTER_FORMS:
                 if single in active:
                     near -= set(cluster)  # switched below, if at all
                 if set(cluster) & set(active):
                     near.discard(single)
+                # (only where its eigenvalue and the next are a pair: an ill-conditioned eigenvalue with no
+                # partner near it keeps its single form, and the face is restarted below)
+                pair_kind = "fast" if cluster == FAST_PAIR_CONSTRAINTS else "slow"
                 if (face.stalled and single in active
-                        and face.eigenvalue_condition[single] > self.defective_condition):
+                        and face.eigenvalue_condition[single] > self.defective_condition
+                        and is_closed_pair(ev, pair_kind)):
                     keep = (keep - {single}) | set(cluster)
+                    near.discard(single)  # held by its cluster from now on, though still near its bound
             keep |= near
             new = tuple(name for name in CONSTRAINTS if name in keep)
             if not new:
                 break
             if new == active:
-                # A collapsed trust region on an unchanged face: restart it once from the end point (the
-                # collapse can come from a run of rejected steps that a fresh radius gets past), else stop.
-                if not face.stalled or restarted:
+                # A collapsed trust region on an unchanged face: restart it from the end point (the collapse
+                # can come from a run of rejected steps that a fresh radius gets past) while each restart
+                # lowers the stationarity tenfold, else stop.
+                if not face.stalled or face.stationarity > 0.1 * restarted:
                     break
-                restarted = True
+                restarted = face.stationarity
             else:
-                restarted = False
+                restarted = np.inf
             active = new
         cost_after = float(ltr_cost(problem, point, check=False))
         kept = bool(np.isfinite(cost_after) and cost_after <= cost_before * (1 + 1e-12))
