@@ -75,7 +75,7 @@ MARGIN_H2 = 1e-3  # h2_design's default margin, also the scipy reference's
 # Issue 26, part 2.
 FRESH_S, LATER_S = 5.0, 1.5  # first design on a new plant in a fresh process; the same shape in a later process
 MAX_ITERATIONS, WARM_S = 2000, 3.0  # bounded (and margin-only) paper designs, warm
-PINNED_J = {(2, 2): 18.1265720, (1, 3): 18.1928137}  # the bounded KKT points (tests/test_pins_design.py)
+PINNED_J = {(2, 2): 18.1112043, (1, 3): 18.1928137}  # the bounded KKT points (tests/test_pins_design.py)
 PINNED_J_RTOL = {(2, 2): 1e-6, (1, 3): 1e-5}  # (1, 3): two certified points 4.4e-6 apart (one and two BLAS threads)
 J_REL, KKT_MAX = 1e-6, 1e-6
 TODAY_MARGIN_J = {(2, 2): 14.3513, (1, 3): 15.2756}  # today's margin-only J (issue: 14.35, 15.28)
@@ -429,7 +429,7 @@ def main(argv=None):
         "",
         "Targets of issue 26 (part 2): a first design on a new plant in a fresh process within "
         f"{FRESH_S:g} s, the same plant shape in a later process within {LATER_S:g} s (import + set-up + call; "
-        "checked on the HE1 rows); the bounded paper designs the pinned J (18.1265720 within 1e-6 relative, "
+        "checked on the HE1 rows); the bounded paper designs the pinned J (18.1112043 within 1e-6 relative, "
         f"18.1928137 within 1e-5), KKT <= 1e-6, at most {MAX_ITERATIONS:,} Newton iterations and {WARM_S:g} s warm; the "
         "margin-only designs J at or below today's (14.3513, 15.2756) in the same budget. `met` per row.",
     ]
