@@ -189,14 +189,24 @@ def main(argv=None):
     bad = abscissa >= 0
     say(f"frozen fast loop of the scheduled compensator at the nodes and midpoints: unstable at {int(bad.sum())} of "
         f"{abscissa.size} (q2 = {np.round(where[bad], 1).tolist()} deg; abscissa up to {abscissa.max():.4g})")
+    t0 = time.perf_counter()
+    switched, report = jflex.switch_where_unstable(params, scheduled)
+    say(f"jflex.switch_where_unstable: {sum(r['switch_at'] is not None for r in report)} of {len(report)} intervals "
+        f"switch instead of interpolating ({time.perf_counter() - t0:.0f} s):")
+    for r in report:
+        if r["switch_at"] is not None:
+            say(f"  {np.degrees(r['q2_from']):+.2f}..{np.degrees(r['q2_to']):+.2f} deg at {np.degrees(r['switch_at']):+.3f}: "
+                f"largest abscissa on its samples {r['worst_abscissa']:.3g} (interpolated {r['interpolated_abscissa']:.3g})")
     for scenario_name, scenario in SCENARIOS.items():
-        where, abscissa = fine_check(params, scheduled, *np.degrees([float(scenario.q_start[1]), float(scenario.q_end[1])]))
-        bad = abscissa >= 0
-        say(f"{scenario_name}: frozen fast loop of the scheduled compensator every {FINE_STEP_DEG} deg: stable at "
-            f"{int((~bad).sum())} of {abscissa.size}, abscissa at most {abscissa.max():.4g} (at {where[np.argmax(abscissa)]:+.2f} deg)"
-            + (f"; unstable at q2 = {np.round(where[bad], 2).tolist()[:20]} deg" if bad.any() else ""))
+        for label, gain in (("scheduled compensator", scheduled), ("switched compensator", switched)):
+            where, abscissa = fine_check(params, gain, *np.degrees([float(scenario.q_start[1]), float(scenario.q_end[1])]))
+            bad = abscissa >= 0
+            say(f"{scenario_name}: frozen fast loop of the {label} every {FINE_STEP_DEG} deg: stable at "
+                f"{int((~bad).sum())} of {abscissa.size}, abscissa at most {abscissa.max():.4g} "
+                f"(at {where[np.argmax(abscissa)]:+.2f} deg)"
+                + (f"; unstable at q2 = {np.round(where[bad], 2).tolist()[:20]} deg" if bad.any() else ""))
     gains = {"slow": None, "q2=0": nominal["compensator"], "multi-model": jflex.fast_gain(multi),
-             "scheduled": scheduled, "scheduled LQR": scheduled_lqr}
+             "scheduled": scheduled, "scheduled, switched": switched, "scheduled LQR": scheduled_lqr}
 
     rows, runs = [], {}
     for scenario_name, scenario in SCENARIOS.items():

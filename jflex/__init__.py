@@ -50,6 +50,7 @@ from .control import ControlSignals as ControlSignals  # noqa: E402
 from .control import FastGain as FastGain  # noqa: E402
 from .control import ReferenceTrajectory as ReferenceTrajectory  # noqa: E402
 from .control import ScheduledGain as ScheduledGain  # noqa: E402
+from .control import switch_where_unstable as switch_where_unstable  # noqa: E402
 from .control import SlowControl as SlowControl  # noqa: E402
 from .control import TorqueReplay as TorqueReplay  # noqa: E402
 from .control import fast_design as fast_design  # noqa: E402

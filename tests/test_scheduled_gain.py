@@ -87,6 +87,95 @@ def test_interpolation_reproduces_nodes_and_matches_numpy(rng):
         np.testing.assert_allclose(at, ref, rtol=0, atol=1e-13)
 
 
+def test_switched_interval_takes_each_node_gain_on_its_side(rng):
+    """On an interval given a switch point s the gain is the first node's on [q_i, s) and the second's on
+    [s, q_{i+1}], exactly (no blend: a mix of two branches is what the switch avoids); the other intervals
+    still match np.interp; a periodic grid's interval across +-pi takes its point in [-pi, pi). The gradient
+    of a switched gain reaches only the node in use (one-hot), that of an interpolated one both (1 - w, w)."""
+    grid = np.array([-2.0, -1.0, 0.5, 2.0])
+    values = rng.normal(size=(4, 2, 3))
+    gain = FastGain.scheduled(grid, values, periodic=False)
+    switched = FastGain(values, q2_grid=grid, periodic=False, switch=[None, 0.2, None])
+    for q, node in ((-0.999, 1), (0.19, 1), (0.2, 2), (0.49, 2)):
+        np.testing.assert_array_equal(np.asarray(switched.at(q).K), values[node])
+    for q in (-1.5, 1.1, 1.9):
+        np.testing.assert_allclose(switched.at(q).K, gain.at(q).K, rtol=0, atol=1e-15)
+    grad = jax.grad(lambda g: jnp.sum(FastGain(g, q2_grid=grid, periodic=False, switch=[None, 0.2, None]).at(0.1).K))(
+        jnp.asarray(values))
+    np.testing.assert_array_equal(np.asarray(grad).sum(axis=(1, 2)), [0.0, 6.0, 0.0, 0.0])
+    w = (0.1 - -1.0) / 1.5
+    grad = jax.grad(lambda g: jnp.sum(FastGain(g, q2_grid=grid, periodic=False).at(0.1).K))(jnp.asarray(values))
+    np.testing.assert_allclose(np.asarray(grad).sum(axis=(1, 2)), [0.0, 6 * (1 - w), 6 * w, 0.0], rtol=1e-14)
+    # Periodic: the interval from 2.0 across +-pi to -2.0 + 2 pi switches at 3.0 (given as such) or at -3.0
+    # (given in [-pi, pi), unwrapped to 2 pi - 3).
+    for at, before, after in ((3.0, 2.9, 3.05), (-3.0, 3.1, -2.95)):
+        ring = FastGain(values, q2_grid=grid, periodic=True, switch=[None, None, None, at])
+        np.testing.assert_array_equal(np.asarray(ring.at(before).K), values[3])
+        np.testing.assert_array_equal(np.asarray(ring.at(after).K), values[0])
+    with pytest.raises(ValueError, match="one point per interval"):
+        FastGain(values, q2_grid=grid, periodic=False, switch=[None, 0.2])
+    with pytest.raises(ValueError, match="must lie in its interval"):
+        FastGain(values, q2_grid=grid, periodic=False, switch=[None, 0.6, None])
+    with pytest.raises(ValueError, match="belong to a scheduled gain"):
+        FastGain(values[0], switch=[0.1])
+
+
+#: G = [N P_w] of two neighbouring elements of the docs' paper_mu schedule (docs/fly_schedule.md: 37 q2, refine=2,
+#: nudge and carry_branch), at q2 = -70 and -65 deg, printed to 17 digits: inputs, on two branches (their gains
+#: differ by a factor 5.5 in the largest entry), each certified at its own q2.
+G_BRANCHES = np.array([
+    [[-9.0892534237559914e+00, 3.3651608297716851e-01, -1.2851881732260669e+01, 7.3318825783731145e-01,
+      3.1904887189805664e+04, 6.6954588214981914e+02],
+     [3.4050172615818735e-03, 8.5884458196906722e-04, 3.5689219865587441e-03, -2.7484822237666675e-03,
+      -1.9978366104706815e+01, -4.1204931279968465e-01],
+     [-6.8656523883631353e+00, 3.9226881959176535e-01, -9.6007758463696593e+00, 4.0848122400262377e-01,
+      2.2981566012563435e+04, 4.8301158926505991e+02],
+     [4.1860614921259139e+02, -1.5213824567713838e+01, 5.9246715797411798e+02, -3.4174093144397723e+01,
+      -1.4712570614507131e+06, -3.0874381578456359e+04]],
+    [[-1.1002252299688426e+01, 5.5158699704916292e-01, -1.6871776138316719e+01, 1.2062879808492117e+00,
+      5.7542719130762835e+03, 1.2351659305066767e+02],
+     [4.2560712967985651e-03, 9.9031027845377013e-04, 5.8211263005803308e-03, -2.9736595175777407e-03,
+      -3.3434961243467183e+00, -6.5071859806558066e-02],
+     [-5.9451246352330411e+00, 4.1091375008647757e-01, -9.0146953030525605e+00, 5.4882874959442063e-01,
+      2.9618011212512520e+03, 6.4240594798444960e+01],
+     [4.1807668081088070e+02, -1.9182369273574707e+01, 6.4477156874830553e+02, -4.8172731024393109e+01,
+      -2.2028798195191295e+05, -4.7230310746583173e+03]]])
+
+
+def _frozen_abscissa(params, q2, G):
+    """alpha of the frozen fast loop of eq. (20) at q2, built here with numpy from the structure's H0, P0."""
+    H0, P0 = np.asarray(STRUCTURE.H0()), np.asarray(STRUCTURE.P0())
+    A, B, C = (np.asarray(m) for m in jflex.fast_subsystem(params, float(q2)))
+    return float(np.linalg.eigvals(np.block([[A, -B @ H0], [-G[:, :4] @ C, P0 - G[:, 4:] @ H0]])).real.max())
+
+
+def test_switch_where_unstable_between_two_branches(paper_mu_params):
+    """Between two neighbouring designs on different branches (-70 and -65 deg, G_BRANCHES) the linear
+    interpolant destabilises the frozen fast loop (abscissa > 0 somewhere on 101 angles of the interval, by
+    numpy's eigenvalues built here), whatever the grid; `switch_where_unstable` switches there instead, and the
+    switched gain, evaluated by ``at`` (the law's own evaluation), keeps the frozen loop stable at all 101 angles
+    (abscissa < 0; each node holds the design margin 0.01 at its own q2). The same pair at the same node twice
+    (a constant gain) interpolates: no switch."""
+    grid = np.deg2rad([-70.0, -65.0])
+    gain = ScheduledGain(q2_grid=grid, gains=G_BRANCHES, structure=STRUCTURE, periodic=False)
+    switched, report = jflex.switch_where_unstable(paper_mu_params, gain)
+    assert len(report) == 1 and report[0]["switch_at"] is not None
+    assert grid[0] < switched.switch[0] <= grid[1]
+    fine = np.linspace(grid[0], grid[1], 101)
+    linear = [_frozen_abscissa(paper_mu_params, x, np.asarray(gain.at(x).gain)) for x in fine]
+    chosen = [_frozen_abscissa(paper_mu_params, x, np.asarray(switched.at(x).gain)) for x in fine]
+    assert max(linear) > 0, max(linear)
+    assert max(chosen) < 0, max(chosen)
+    assert report[0]["interpolated_abscissa"] > 0 and report[0]["worst_abscissa"] < 0
+    same = ScheduledGain(q2_grid=grid, gains=np.stack([G_BRANCHES[1]] * 2), structure=STRUCTURE, periodic=False)
+    kept, report = jflex.switch_where_unstable(paper_mu_params, same)
+    assert report[0]["switch_at"] is None and kept.switch == (None,)
+    with pytest.raises(ValueError, match="scheduled compensator"):
+        jflex.switch_where_unstable(paper_mu_params, FastGain.compensator(G_BRANCHES[0], STRUCTURE))
+    with pytest.raises(ValueError, match="samples"):
+        jflex.switch_where_unstable(paper_mu_params, gain, samples=2)
+
+
 def test_periodic_schedule_is_continuous_across_pi(lqr_schedule):
     """On the closed grid [-pi, pi] (5 nodes: -pi and pi one configuration, kept once, their gains equal) the gain just below pi equals
     the gain just above -pi (within 1e-6 of its size for angles 2e-9 apart: the slope is at most |Delta K| / (pi / 2));
@@ -161,7 +250,7 @@ def test_bad_input_is_named(lqr_schedule):
             ScheduledGain(**kwargs)
     with pytest.raises(ValueError, match="not both"):
         ScheduledGain(object(), q2_grid=grid, gains=Ks)
-    with pytest.raises(ValueError, match="periodic belongs to a scheduled gain"):
+    with pytest.raises(ValueError, match="periodic and switch belong to a scheduled gain"):
         FastGain(Ks[0], periodic=True)
     gain = ScheduledGain(q2_grid=grid[:3], gains=Ks[:3])
     with pytest.raises(ValueError, match="take gain.at\\(q2\\) first"):

@@ -12,5 +12,6 @@ from ._fast_gain import FastGain as FastGain
 from ._fast_gain import fast_gain as fast_gain
 from ._replay import TorqueReplay as TorqueReplay
 from ._scheduled_gain import ScheduledGain as ScheduledGain
+from ._scheduled_gain import switch_where_unstable as switch_where_unstable
 from ._trajectory import ReferenceTrajectory as ReferenceTrajectory
 from ._trajectory import reference_trajectory as reference_trajectory

@@ -38,6 +38,7 @@ from ._scheduled_gain import (
     FULL_STATE,
     ScheduledGain,
     check_schedule_grid,
+    check_switch_points,
     interpolate_in_q2,
     schedule_nodes,
 )
@@ -58,6 +59,9 @@ class FastGain(eqx.Module):
             covers the circle (jflex/control/_scheduled_gain.py). A periodic grid
             holding both -pi and pi keeps the node at -pi only (the same
             configuration; their gains must agree). Static.
+        switch: a scheduled gain only: None (interpolate everywhere), or one point per interval
+            where the gain switches from one node's to the next's instead of interpolating (NaN:
+            interpolate there; `jflex.switch_where_unstable` chooses them). Static.
 
     Raises:
         ValueError: a gain that is not a 2-D array (3-D with a grid, its leading axis
@@ -70,17 +74,18 @@ class FastGain(eqx.Module):
     structure: CompensatorStructure | None = eqx.field(static=True, default=None)
     q2_grid: tuple[float, ...] | None = eqx.field(static=True, default=None)
     periodic: bool = eqx.field(static=True, default=False)
+    switch: tuple[float, ...] | None = eqx.field(static=True, default=None)
 
     def __init__(self, gain, structure: CompensatorStructure | None = None, q2_grid=None,
-                 periodic: bool | None = None):
+                 periodic: bool | None = None, switch=None):
         gain = jnp.asarray(gain, dtype=jnp.float64)
         if structure is not None and not isinstance(structure, CompensatorStructure):
             structure = CompensatorStructure(tuple(structure))
         self.structure = structure
         if q2_grid is None:
-            if periodic is not None:
-                raise ValueError("periodic belongs to a scheduled gain: give q2_grid too")
-            self.gain, self.q2_grid, self.periodic = gain, None, False
+            if periodic is not None or switch is not None:
+                raise ValueError("periodic and switch belong to a scheduled gain: give q2_grid too")
+            self.gain, self.q2_grid, self.periodic, self.switch = gain, None, False, None
             return
         grid = check_schedule_grid(q2_grid)
         if gain.ndim != 3 or gain.shape[0] != grid.size:
@@ -95,6 +100,7 @@ class FastGain(eqx.Module):
         self.gain = gain if keep.size == gain.shape[0] else gain[keep]
         self.q2_grid = tuple(float(x) for x in grid)
         self.periodic = periodic
+        self.switch = None if switch is None else check_switch_points(grid, periodic, switch)
 
     def __check_init__(self):
         shape = tuple(jnp.shape(self.gain))
@@ -143,10 +149,11 @@ class FastGain(eqx.Module):
 
     def at(self, q2) -> "FastGain":
         """The fixed gain at q2 (rad; traceable): a scheduled gain interpolated piecewise linearly in q2
-        wrapped to [-pi, pi) (jflex/control/_scheduled_gain.py), a fixed gain itself."""
+        wrapped to [-pi, pi), or switched on the intervals of ``switch`` (jflex/control/_scheduled_gain.py),
+        a fixed gain itself."""
         if self.q2_grid is None:
             return self
-        return FastGain(interpolate_in_q2(self.q2_grid, self.gain, q2, self.periodic), self.structure)
+        return FastGain(interpolate_in_q2(self.q2_grid, self.gain, q2, self.periodic, self.switch), self.structure)
 
     def _need_fixed(self, name: str):
         if self.q2_grid is not None:

@@ -27,6 +27,12 @@ leave their hull and overshoot), and its rate dG/dq2 is bounded by the nodes'
 largest difference quotient. The interpolation is g_i + w (g_{i+1} - g_i), so a
 constant schedule is exactly the fixed gain.
 
+**Switching.** Where two neighbouring designs lie on different branches their mix
+can destabilise the loop however fine the grid: `switch_where_unstable` gives such
+an interval a switch point, and the gain there is one node's or the other's
+(``FastGain.switch``), chosen where the worse of the two frozen loops is most
+stable.
+
 **Why interpolating a compensator with its own state is safe, and where it is not.**
 
 - *Fixed coordinates.* The compensator is in the observer canonical form of eq.
@@ -228,7 +234,7 @@ def wrap_angle(q2):
     return jnp.where(inside, q2, jnp.mod(q2 + jnp.pi, 2 * jnp.pi) - jnp.pi)
 
 
-def interpolate_in_q2(q2_grid, gains, q2, periodic: bool):
+def interpolate_in_q2(q2_grid, gains, q2, periodic: bool, switch=None):
     """The gain at q2: piecewise linear between the nodes (module docstring); jit, vmap and grad compatible.
 
     Arguments:
@@ -237,9 +243,14 @@ def interpolate_in_q2(q2_grid, gains, q2, periodic: bool):
         q2: scalar angle, rad (any real: wrapped to [-pi, pi)).
         periodic: whether the nodes close the circle (then the interval from the last node to the
             first + 2 pi runs across +-pi).
+        switch: None, or one entry per interval (n - 1; n with ``periodic``, the last the interval
+            across +-pi, its point unwrapped above the last node) as `check_switch_points` returns
+            them: NaN where the interval interpolates, else the angle at which the gain switches from
+            the interval's first node to its second (no blend; `switch_where_unstable`); None is NaN.
 
     Returns:
-        (a, b) the interpolated gain g_i + w (g_{i+1} - g_i), w in [0, 1].
+        (a, b) the interpolated gain g_i + w (g_{i+1} - g_i), w in [0, 1] (g_i or g_{i+1} itself on a
+        switched interval).
     """
     nodes = np.asarray(q2_grid, dtype=np.float64)
     if periodic:
@@ -252,4 +263,117 @@ def interpolate_in_q2(q2_grid, gains, q2, periodic: bool):
     x = jnp.clip(x, nodes[0], nodes[-1])
     i = jnp.clip(jnp.searchsorted(nodes, x, side="right") - 1, 0, nodes.shape[0] - 2)
     w = (x - nodes[i]) / (nodes[i + 1] - nodes[i])
-    return gains[i] + w * (gains[i + 1] - gains[i])
+    out = gains[i] + w * (gains[i + 1] - gains[i])
+    if switch is None:
+        return out
+    at = jnp.asarray(np.array([np.nan if a is None else a for a in switch], dtype=np.float64))[i]
+    return jnp.where(jnp.isnan(at), out, jnp.where(x < at, gains[i], gains[i + 1]))
+
+
+def check_switch_points(q2_grid: np.ndarray, periodic: bool, switch) -> tuple[float, ...]:
+    """The switch points of a scheduled gain, checked (eager; `jflex.FastGain` calls it).
+
+    Arguments:
+        q2_grid: the kept grid of the gain.
+        periodic: whether it is periodic.
+        switch: one value per interval (n - 1, or n with ``periodic``: the last one the interval from the last
+            node across +-pi to the first, given in [-pi, pi) or unwrapped), NaN where it interpolates.
+
+    Returns:
+        The points as a tuple, None where the interval interpolates (a static field: NaN would not compare
+        equal to itself), the periodic interval's unwrapped above the last node.
+
+    Raises:
+        ValueError: the wrong number of points, or a point outside its interval.
+    """
+    nodes = np.asarray(q2_grid, dtype=np.float64)
+    if periodic:
+        nodes = np.concatenate([nodes, [nodes[0] + 2 * np.pi]])
+    points = np.array([np.nan if a is None else a for a in np.asarray(switch, dtype=object).reshape(-1)],
+                      dtype=np.float64)
+    if points.size != nodes.size - 1:
+        raise ValueError(f"switch needs one point per interval of the grid ({nodes.size - 1}"
+                         f"{', the last across +-pi' if periodic else ''}), got {points.size}")
+    if periodic and np.isfinite(points[-1]) and points[-1] < nodes[-2]:
+        points[-1] += 2 * np.pi
+    for k, at in enumerate(points):
+        if not np.isnan(at) and not nodes[k] < at <= nodes[k + 1]:
+            raise ValueError(f"switch point {k} ({at:.6g} rad) must lie in its interval ({nodes[k]:.6g}, "
+                             f"{nodes[k + 1]:.6g}] or be NaN (interpolate)")
+    return tuple(None if np.isnan(x) else float(x) for x in points)
+
+
+def switch_where_unstable(model, gain, *, samples: int = 41):
+    """Switch, instead of interpolating, on the intervals of a scheduled compensator where the interpolated
+    gain does not stabilise the frozen fast loop.
+
+    Where two neighbouring designs lie on different branches (a jump in the gains, `jflex.gain_schedule`'s
+    continuity report) their mix can be far from both and destabilise the loop between them, however fine
+    the grid. Each node's gain stabilises its own plant with the design margin, and its neighbours' plants
+    nearly so: on such an interval the gain switches from one node's to the other's at the angle where
+    the worse of the two frozen loops is most stable. For every interval [q_i, q_{i+1}], at ``samples``
+    equally spaced angles (ends included), with numpy's eigenvalues of A~ - B~ G C~ of the plant there:
+    if the linear interpolant's spectral abscissa is negative at all of them, the interval interpolates;
+    else its switch point s minimises max(max over [q_i, s) of alpha with G_i, max over [s, q_{i+1}] of
+    alpha with G_{i+1}). The switch is a jump in (N, P_w) of a compensator in fixed coordinates: the
+    torque u_t = -H0 w does not jump, the compensator's dynamics do (the time-varying loop is then a
+    switched one: frozen stability on each side, no proof for a fast manoeuvre; the evidence is the
+    simulation, docs/fly_schedule.md).
+
+    Not traceable: eager numpy, on concrete gains (a design-time step, like building the schedule).
+
+    Arguments:
+        model: the `jflex.ArmParams` or `jflex.ArmModel` of the schedule.
+        gain: a scheduled compensator (`jflex.ScheduledGain` of a compensator schedule).
+        samples: angles per interval (>= 3).
+
+    Returns:
+        (the gain with its switch points, one dict per interval: ``q2_from``, ``q2_to``, ``switch_at``
+        (None where it interpolates), ``worst_abscissa`` (the largest abscissa on the interval's samples
+        with the gain chosen) and ``interpolated_abscissa`` (the linear interpolant's)).
+
+    Raises:
+        ValueError: a gain that is not a scheduled compensator, samples < 3.
+    """
+    from ..model import fast_subsystem
+
+    if not getattr(gain, "is_scheduled", False) or gain.structure is None:
+        raise ValueError("switch_where_unstable needs a scheduled compensator (jflex.ScheduledGain of a "
+                         "compensator schedule)")
+    if not (isinstance(samples, (int, np.integer)) and samples >= 3):
+        raise ValueError(f"samples must be an integer >= 3, got {samples!r}")
+    structure = gain.structure
+    nodes = np.asarray(gain.q2_grid)
+    G = np.asarray(gain.gain)
+    if gain.periodic:
+        nodes, G = np.concatenate([nodes, [nodes[0] + 2 * np.pi]]), np.concatenate([G, G[:1]])
+    plants = {}
+
+    def abscissa(x, g):
+        key = float(x)
+        if key not in plants:
+            plants[key] = tuple(np.asarray(m) for m in structure.augment(*fast_subsystem(model, key)))
+        A, B, C = plants[key]
+        return float(np.max(np.linalg.eigvals(A - B @ g @ C).real))
+
+    points, report = [], []
+    for k in range(nodes.size - 1):
+        xs = np.linspace(nodes[k], nodes[k + 1], samples)
+        lin = np.array([abscissa(x, G[k] + (x - nodes[k]) / (nodes[k + 1] - nodes[k]) * (G[k + 1] - G[k]))
+                        for x in xs])
+        row = dict(q2_from=float(nodes[k]), q2_to=float(nodes[k + 1]), interpolated_abscissa=float(lin.max()))
+        if lin.max() < 0:
+            points.append(np.nan)
+            report.append(dict(row, switch_at=None, worst_abscissa=float(lin.max())))
+            continue
+        first = np.array([abscissa(x, G[k]) for x in xs])
+        second = np.array([abscissa(x, G[k + 1]) for x in xs])
+        # Switching at xs[j]: the first node's gain on xs[:j], the second's on xs[j:].
+        worst = [max(first[:j].max(), second[j:].max()) for j in range(1, samples)]
+        j = 1 + int(np.argmin(worst))
+        points.append(float(xs[j]))
+        report.append(dict(row, switch_at=float(xs[j]), worst_abscissa=float(min(worst))))
+    from ._fast_gain import FastGain
+
+    switched = FastGain(gain.gain, structure, q2_grid=gain.q2_grid, periodic=gain.periodic, switch=points)
+    return switched, report
