@@ -382,3 +382,27 @@ def test_sweep_closes_each_q2_with_the_interpolated_gain(paper_mu_params):
         np.testing.assert_array_equal(a[:2], f[:2])
         np.testing.assert_allclose(a[2], m[2], rtol=1e-12)
         assert abs(a[2] - f[2]) > 1e-6 * abs(f[2])  # and not the fixed gain's value there
+
+
+@pytest.mark.slow
+def test_switched_schedule_flies_the_folded_manoeuvre(paper_mu_params):
+    """The README's and docs/fly_schedule.md's flight: the docs' schedule nodes (docs/schedule/fly_schedule_nodes.npz:
+    58 elements of `jflex.gain_schedule` over the circle, not periodic), switched where they do not interpolate,
+    fly the folded manoeuvre q2 -150 -> +150 deg in 4 s (8 s run, 1 ms sampling): the run finite, elastic energy
+    ratio below 1e-6 and tip residual RMS below 3.8 mm (measured 4.87e-7 and 1.93 mm: twice as bad fails; the q2 = 0
+    and multi-model compensators end at 2.2e6 and 2.5e4). The switch is on 8 intervals, those the docs list."""
+    import pathlib
+
+    data = np.load(pathlib.Path(__file__).resolve().parents[1] / "docs" / "schedule" / "fly_schedule_nodes.npz")
+    order = np.argsort(data["q2"])
+    gain = ScheduledGain(q2_grid=data["q2"][order], gains=data["G"][order], structure=STRUCTURE, periodic=False)
+    switched, report = jflex.switch_where_unstable(paper_mu_params, gain)
+    at = sorted(round(float(np.degrees(r["q2_from"])), 1) for r in report if r["switch_at"] is not None)
+    assert at == [-112.5, -110.0, -107.5, -70.0, 70.0, 105.0, 107.5, 110.0], at
+    folded = Scenario((0.0, np.deg2rad(-150.0)), (0.0, np.deg2rad(150.0)), 4.0)
+    run = jflex.simulate(paper_mu_params, folded.controllers(paper_mu_params, switched)["composite_output"],
+                         t_final=folded.t_final)
+    m = jflex.simulation_metrics(run, manoeuvre_time=float(folded.T))
+    assert m["success"]
+    assert m["elastic_energy_ratio"] < 1e-6, m["elastic_energy_ratio"]
+    assert m["tip_y_residual_rms"] < 3.8e-3, m["tip_y_residual_rms"]
